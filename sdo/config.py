@@ -1,0 +1,201 @@
+"""Configuration models shared by every layer and stage (pydantic, strict, unknown keys rejected).
+
+These are the typed settings that the spec files (``experiments/*.yaml``) resolve into. Every layer
+takes its own config object from here, so a field means the same thing everywhere. Defaults are the
+paper's (Table 1, Table 4, Secs. 4.3-4.4) or LocoMuJoCo 1.0's where the paper is silent.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class Strict(BaseModel):
+    """Base: strict types, unknown keys rejected, immutable."""
+
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+# --------------------------------------------------------------------------------------------- data
+class AdapterSource(Strict):
+    """Extra clips from a file in another format (see ``sdo.data.adapters``)."""
+
+    format: Literal["locomujoco", "beyondmimic"]
+    path: str
+    collection: str = "external"
+    name: str | None = None
+
+
+class RolesConfig(Strict):
+    """The four data roles of Sec. 4.2, as clip lists ("collection/clip" or "collection/*")."""
+
+    pretrain: list[str]
+    calibration: list[str]
+    validation: list[str]
+    formal: list[str] = Field(default_factory=lambda: ["walk_turn"])
+    # pairs of roles allowed to share clips, e.g. [["pretrain", "calibration"]]
+    allow_overlap: list[tuple[str, str]] = Field(default_factory=list)
+
+
+class ReferenceConfig(Strict):
+    """A composed control reference (Sec. 4.1: coupled turning and walking)."""
+
+    name: str = "walk_turn"
+    segments: list[str] = Field(
+        default_factory=lambda: [
+            "walker/0walk_forward",
+            "walker/turn_left0",
+            "walker/0walk_forward",
+            "walker/turn_right0",
+            "walker/0walk_forward",
+            "walker/turn_left1",
+            "walker/0walk_forward",
+            "walker/turn_right1",
+        ]
+    )
+    min_duration_s: float = 10.0
+    blend_s: float = 0.1
+
+
+class DatasetConfig(Strict):
+    collections: list[str] = Field(default_factory=lambda: ["deepmimic", "walker"])
+    rate_hz: float = 100.0
+    mirror: bool = False  # add left-right mirrored copies of every clip ("<name>_mirror")
+    loop_cycles: int = 1  # looping clips are cycled this many times, root carried forward
+    roles: RolesConfig
+    references: list[ReferenceConfig] = Field(default_factory=lambda: [ReferenceConfig()])
+    adapters: list[AdapterSource] = Field(default_factory=list)
+    from_file: str | None = None  # load an exported dataset file instead of building from pybullet
+
+
+# ---------------------------------------------------------------------------------------- predictor
+class PredictorConfig(Strict):
+    """Table 1 at full size by default."""
+
+    n_hist: int = 3
+    n_fut: int = 30
+    d_model: int = 512
+    heads: int = 8
+    enc_layers: int = 6
+    dec_layers: int = 6
+    ff_dim: int = 2048
+    latent_dim: int = 256
+    latent_hidden: int = 1024
+    refine_steps: int = 20
+    refine_blocks: int = 6
+    refine_hidden: int = 1024
+    time_dim: int = 256
+    dropout: float = 0.0
+
+
+class PredictorTrainConfig(Strict):
+    batch_size: int = 256
+    learning_rate: float = 3e-4
+    weight_decay: float = 1e-4
+    coarse_steps: int = 20000
+    refine_train_steps: int = 20000
+    eval_every: int = 500
+    patience: int = 10  # evaluations without held-out improvement before early stop
+    heldout_fraction: float = 0.1
+    checkpoint_every: int = 1000
+    max_grad_norm: float = 1.0
+
+
+# -------------------------------------------------------------------------------------- calibration
+class CalibrationConfig(Strict):
+    energy_clip: float = 3.0  # Eq. 10's clip
+    horizons: list[int] = Field(default_factory=lambda: [1, 5, 15, 30])  # Sec. 4.5
+    bootstrap_resamples: int = 1000
+    bootstrap_seed: int = 0
+
+
+# -------------------------------------------------------------------------------------------- control
+class MimicConfig(Strict):
+    """LocoMuJoCo 1.0 MimicReward (its mimic example's weights)."""
+
+    w_qpos: float = 0.4
+    w_qvel: float = 0.2
+    w_rpos: float = 0.5
+    w_rquat: float = 0.3
+    w_rvel: float = 0.1
+    k_qpos: float = 10.0
+    k_qvel: float = 2.0
+    k_rpos: float = 100.0
+    k_rquat: float = 10.0
+    k_rvel: float = 0.1
+    action_penalty: float = 0.01
+    sites: list[str] = Field(
+        default_factory=lambda: ["upper_body", "right_hand", "left_hand", "right_foot", "left_foot"]
+    )
+
+
+class EnvConfig(Strict):
+    episode_steps: int = 1000
+    physics_dt: float = 0.002
+    substeps: int = 5
+    height_tolerance: float = 0.3
+    orientation_tolerance: float = 1.0  # radians of root-orientation error before termination
+    solver_iterations: int = 4
+    ls_iterations: int = 4
+    mimic: MimicConfig = Field(default_factory=MimicConfig)
+
+
+class PPOConfig(Strict):
+    """Table 4 / LocoMuJoCo 1.0 defaults."""
+
+    total_timesteps: int = 300_000_000
+    num_envs: int = 2048
+    num_steps: int = 200
+    update_epochs: int = 4
+    num_minibatches: int = 32
+    learning_rate: float = 1e-4
+    adam_eps: float = 1e-5
+    max_grad_norm: float = 0.5
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    clip_value: bool = True
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    hidden: list[int] = Field(default_factory=lambda: [512, 256])
+    activation: Literal["tanh", "relu"] = "tanh"
+    action_std: float = 0.2
+    normalize_obs: bool = True
+    normalize_reward: bool = True
+    checkpoint_every: int = 10  # updates
+
+    @model_validator(mode="after")
+    def _divisible(self) -> "PPOConfig":
+        batch = self.num_envs * self.num_steps
+        if batch % self.num_minibatches:
+            raise ValueError(
+                f"num_envs*num_steps={batch} is not divisible by num_minibatches={self.num_minibatches}"
+            )
+        return self
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, self.total_timesteps // (self.num_envs * self.num_steps))
+
+
+class SDOConfig(Strict):
+    """Eqs. 14-22 settings; the formal values of Eq. 23 by default."""
+
+    beta: float = 0.05
+    lambda_ref: float = 2.0
+    tau_energy: float = 1.0
+    tau_distance: float = 0.5
+    w_pos: float = 1.0
+    w_vel: float = 1.0
+    w_rot: float = 1.0
+    ungated: bool = False  # c_t = 1 (Eq. 22)
+
+
+class EvalConfig(Strict):
+    """Sec. 4.4's common evaluator."""
+
+    num_envs: int = 32
+    steps: int = 1000
+    beta_eval: float = 0.0
+    deterministic: bool = True
