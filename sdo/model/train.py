@@ -1,0 +1,375 @@
+"""Two-stage predictor training (Eq. 7 then Eq. 8), inference, and (de)serialisation.
+
+``train_predictor`` trains the Transformer on the coarse loss (stage 1), freezes it, then trains the
+refiner through the unrolled deterministic loop (stage 2). Both stages use AdamW with global-norm
+clipping (optax), evaluate every ``eval_every`` steps, and stop early after ``patience`` evaluations
+without a held-out improvement, keeping the best parameters.
+
+Determinism and exact resume. Parameters come from ``jax.random.PRNGKey(seed)``; the minibatch of
+stage ``k`` at step ``s`` is ``numpy.random.default_rng([seed, k, s]).integers(0, n_train, batch)``,
+so the sampling state is a function of (seed, stage, step) and needs no separate RNG in the
+checkpoint. A checkpoint holds stage, step, both parameter sets, both optimiser states, the best
+parameters, best held-out loss and the evaluations since the last improvement; restoring it and
+continuing gives the same result, bit for bit on CPU, as an uninterrupted run.
+
+Training-loss curves are evaluated on a fixed subset of at most ``EVAL_TRAIN_MAX`` training windows
+(chosen by the seed), not on the running minibatches, so the logged values are reproducible.
+Without held-out windows there is no early stopping and the last parameters are kept.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from sdo.config import PredictorConfig, PredictorTrainConfig
+from sdo.model.refiner import RefineNet, init_refiner, refine, refine_loss
+from sdo.model.transformer import CoarsePredictor, check_config, coarse_loss, init_coarse
+
+EVAL_TRAIN_MAX = 2048
+EVAL_CHUNK = 512
+FORMAT = "sdo.predictor/1"
+
+
+# ------------------------------------------------------------------------------------- inference
+@functools.lru_cache(maxsize=16)
+def _predict_fn(cfg: PredictorConfig, D: int):
+    coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
+
+    def f(params, H):
+        C, z = coarse_net.apply({"params": params["coarse"]}, H)
+        X = refine(ref_net, params["refine"], C, z, cfg.refine_steps)
+        return {"z": z, "coarse": C, "refined": X}
+
+    return jax.jit(f)
+
+
+def predict(params, cfg: PredictorConfig, H) -> dict:
+    """Frozen predictor on normalised histories H (B, n_hist, D): ``{z (B, L), coarse, refined (B, M, D)}``.
+
+    Deterministic (no noise anywhere), jitted once per (cfg, D).
+    """
+    H = jnp.asarray(H, jnp.float32)
+    if H.ndim != 3 or H.shape[1] != cfg.n_hist:
+        raise ValueError(f"predict: H must be (B, {cfg.n_hist}, D), got {tuple(H.shape)}")
+    return _predict_fn(cfg, int(H.shape[-1]))(params, H)
+
+
+def predict_chunked(params, cfg: PredictorConfig, H, chunk: int = EVAL_CHUNK) -> dict:
+    """:func:`predict` over a large batch in fixed-size chunks (the last one padded), as numpy arrays."""
+    H = np.asarray(H, np.float32)
+    n = len(H)
+    outs: dict[str, list] = {"z": [], "coarse": [], "refined": []}
+    chunk = max(1, min(chunk, n)) if n else 1
+    for i in range(0, n, chunk):
+        h = H[i : i + chunk]
+        k = len(h)
+        if k < chunk:
+            h = np.concatenate([h, np.repeat(h[-1:], chunk - k, axis=0)])
+        o = predict(params, cfg, h)
+        for key in outs:
+            outs[key].append(np.asarray(o[key])[:k])
+    if not n:
+        D = H.shape[-1]
+        return {"z": np.zeros((0, cfg.latent_dim), np.float32), "coarse": np.zeros((0, cfg.n_fut, D), np.float32),
+                "refined": np.zeros((0, cfg.n_fut, D), np.float32)}
+    return {k: np.concatenate(v) for k, v in outs.items()}
+
+
+# --------------------------------------------------------------------------------------- bundle
+def config_fingerprint(cfg: PredictorConfig, state_dim: int) -> str:
+    """sha256 of the architecture (the config's JSON and the state dimension)."""
+    blob = json.dumps({"cfg": cfg.model_dump(), "state_dim": state_dim}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class PredictorBundle:
+    """A frozen predictor: parameters, architecture and the model-input normalisation.
+
+    ``state_mean``/``state_std`` are the *pretraining corpus* statistics that normalise every model
+    input and de-normalise every output (the calibration artifact's state std is a different thing:
+    the reward's state scales s_q, s_qd of Eqs. 15-16).
+    """
+
+    cfg: PredictorConfig
+    state_dim: int
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    params: Any
+
+    @property
+    def fingerprint(self) -> str:
+        return config_fingerprint(self.cfg, self.state_dim)
+
+    def predict(self, H) -> dict:
+        return predict(self.params, self.cfg, H)
+
+    def to_bytes(self) -> bytes:
+        """msgpack (flax.serialization) of format tag, config, fingerprint, normalisation and params."""
+        meta = {"format": FORMAT, "cfg": self.cfg.model_dump(), "state_dim": self.state_dim,
+                "fingerprint": self.fingerprint}
+        tree = {"meta": json.dumps(meta, sort_keys=True),
+                "state_mean": np.asarray(self.state_mean, np.float64),
+                "state_std": np.asarray(self.state_std, np.float64),
+                "params": jax.tree.map(np.asarray, flax.serialization.to_state_dict(self.params))}
+        return flax.serialization.msgpack_serialize(tree)
+
+    @classmethod
+    def from_bytes(cls, data: bytes, where: str = "predictor") -> "PredictorBundle":
+        try:
+            tree = flax.serialization.msgpack_restore(data)
+            meta = json.loads(tree["meta"])
+        except Exception as e:  # noqa: BLE001 - any decoding failure means a corrupt file
+            raise ValueError(f"{where}: not a readable predictor file ({type(e).__name__}: {e})") from None
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{where}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        cfg = PredictorConfig(**meta["cfg"])
+        D = int(meta["state_dim"])
+        if config_fingerprint(cfg, D) != meta["fingerprint"]:
+            raise ValueError(f"{where}: config fingerprint does not match its config")
+        params = jax.tree.map(jnp.asarray, tree["params"])
+        expect = jax.eval_shape(lambda: init_params(cfg, D, 0))
+        got_shapes = jax.tree.map(lambda a: a.shape, params)
+        if jax.tree.map(lambda a: a.shape, expect) != got_shapes:
+            raise ValueError(f"{where}: parameter shapes do not match the stored config")
+        return cls(cfg, D, np.asarray(tree["state_mean"]), np.asarray(tree["state_std"]), params)
+
+
+def init_params(cfg: PredictorConfig, state_dim: int, seed: int):
+    kc, kr = jax.random.split(jax.random.PRNGKey(seed))
+    return {"coarse": init_coarse(cfg, state_dim, kc), "refine": init_refiner(cfg, state_dim, kr)}
+
+
+def param_count(cfg: PredictorConfig, state_dim: int) -> dict:
+    """Parameter counts (no allocation): coarse Transformer, refiner, total."""
+    shapes = jax.eval_shape(lambda: init_params(cfg, state_dim, 0))
+    n = {k: int(sum(np.prod(x.shape) for x in jax.tree.leaves(v))) for k, v in shapes.items()}
+    n["total"] = n["coarse"] + n["refine"]
+    return n
+
+
+# ------------------------------------------------------------------------------------- training
+def _optimizer(tc: PredictorTrainConfig):
+    return optax.chain(optax.clip_by_global_norm(tc.max_grad_norm),
+                       optax.adamw(tc.learning_rate, weight_decay=tc.weight_decay))
+
+
+@functools.lru_cache(maxsize=8)
+def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
+    coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
+    opt = _optimizer(tc)
+
+    def l1(p, H, Y):
+        C, _ = coarse_net.apply({"params": p}, H)
+        return coarse_loss(C, Y)
+
+    def l2(pr, pc, H, Y):
+        C, z = coarse_net.apply({"params": pc}, H)
+        C, z = jax.lax.stop_gradient(C), jax.lax.stop_gradient(z)
+        return refine_loss(refine(ref_net, pr, C, z, cfg.refine_steps), Y)
+
+    @jax.jit
+    def step1(p, o, H, Y):
+        loss, g = jax.value_and_grad(l1)(p, H, Y)
+        u, o = opt.update(g, o, p)
+        return optax.apply_updates(p, u), o, loss
+
+    @jax.jit
+    def step2(pr, o, pc, H, Y):
+        loss, g = jax.value_and_grad(l2)(pr, pc, H, Y)
+        u, o = opt.update(g, o, pr)
+        return optax.apply_updates(pr, u), o, loss
+
+    @jax.jit
+    def sse(pc, pr, H, Y, w):
+        """Per-chunk weighted sums of squared error of coarse and refined futures."""
+        C, z = coarse_net.apply({"params": pc}, H)
+        X = refine(ref_net, pr, C, z, cfg.refine_steps)
+        per_c = jnp.mean((C - Y) ** 2, axis=(1, 2))
+        per_r = jnp.mean((X - Y) ** 2, axis=(1, 2))
+        return jnp.sum(per_c * w), jnp.sum(per_r * w)
+
+    @jax.jit
+    def sse_coarse(pc, H, Y, w):
+        C, _ = coarse_net.apply({"params": pc}, H)
+        return jnp.sum(jnp.mean((C - Y) ** 2, axis=(1, 2)) * w)
+
+    return opt, step1, step2, sse, sse_coarse
+
+
+def _eval(fn, H, Y, chunk, *params, refined: bool):
+    """Mean Eq. 7 (and Eq. 8) loss over all windows, in padded fixed-size chunks."""
+    n = len(H)
+    chunk = min(chunk, n)
+    tot_c = tot_r = 0.0
+    for i in range(0, n, chunk):
+        h, y = H[i : i + chunk], Y[i : i + chunk]
+        k = len(h)
+        w = np.zeros(chunk, np.float32)
+        w[:k] = 1.0
+        if k < chunk:
+            h = np.concatenate([h, np.repeat(h[-1:], chunk - k, 0)])
+            y = np.concatenate([y, np.repeat(y[-1:], chunk - k, 0)])
+        out = fn(*params, h, y, w)
+        if refined:
+            tot_c += float(out[0]); tot_r += float(out[1])  # noqa: E702
+        else:
+            tot_c += float(out)
+    return (tot_c / n, tot_r / n) if refined else tot_c / n
+
+
+def _as_windows(H, Y, cfg: PredictorConfig, name: str):
+    H, Y = np.asarray(H, np.float32), np.asarray(Y, np.float32)
+    if H.ndim != 3 or Y.ndim != 3 or H.shape[1] != cfg.n_hist or Y.shape[1] != cfg.n_fut or len(H) != len(Y) \
+            or H.shape[2] != Y.shape[2]:
+        raise ValueError(f"train_predictor: {name} windows must be H (B, {cfg.n_hist}, D) and Y (B, {cfg.n_fut}, D),"
+                         f" got {H.shape} and {Y.shape}")
+    if not (np.all(np.isfinite(H)) and np.all(np.isfinite(Y))):
+        raise ValueError(f"train_predictor: {name} windows contain non-finite values")
+    return H, Y
+
+
+def train_predictor(
+    H_train, Y_train, H_val, Y_val,
+    model_cfg: PredictorConfig, train_cfg: PredictorTrainConfig, seed: int, *,
+    checkpoint: Any = None,
+    log: Callable[[int, dict], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+):
+    """Train the predictor on normalised windows; returns ``(params, info)``.
+
+    ``checkpoint``: an object with ``save(step, bytes)`` and ``latest() -> (step, bytes) | None``
+    (``RunContext.ckpt``); if ``latest()`` has a state, training resumes from it. ``log(step, dict)``
+    receives ``pretrain/coarse_train``, ``pretrain/coarse_heldout``, ``pretrain/refine_train``,
+    ``pretrain/refine_heldout`` and, in stage 2, ``pretrain/heldout_coarse_mse`` and
+    ``pretrain/heldout_refined_mse`` (coarse vs refined on the same held-out windows). Stage-2 steps
+    are logged after the stage-1 steps (global step = coarse_steps + step). ``should_stop()`` is polled
+    every step; when it returns True the state is checkpointed and ``info["interrupted"]`` is True.
+    """
+    check_config(model_cfg)
+    tc = train_cfg
+    H_train, Y_train = _as_windows(H_train, Y_train, model_cfg, "training")
+    if len(H_train) == 0:
+        raise ValueError("train_predictor: no training windows")
+    has_val = H_val is not None and len(H_val) > 0
+    if has_val:
+        H_val, Y_val = _as_windows(H_val, Y_val, model_cfg, "held-out")
+        if H_val.shape[2] != H_train.shape[2]:
+            raise ValueError("train_predictor: held-out and training windows differ in state dimension")
+    D = int(H_train.shape[2])
+    opt, step1, step2, sse, sse_coarse = _step_fns(model_cfg, tc, D)
+    log = log or (lambda step, d: None)
+    should_stop = should_stop or (lambda: False)
+
+    sub = np.sort(np.random.default_rng([seed, 99]).permutation(len(H_train))[:EVAL_TRAIN_MAX])
+    H_tr_eval, Y_tr_eval = H_train[sub], Y_train[sub]
+
+    p0 = init_params(model_cfg, D, seed)
+    state = {
+        "stage": 1, "step": 0,
+        "coarse": p0["coarse"], "refine": p0["refine"],
+        "opt1": opt.init(p0["coarse"]), "opt2": opt.init(p0["refine"]),
+        "best_1": p0["coarse"], "best_2": p0["refine"], "best_loss": np.float64(np.inf), "bad": 0, "stopped_early_1": False,
+        "stopped_early_2": False, "steps_1": 0, "steps_2": 0,
+        "best_loss_1": np.float64(np.inf), "best_loss_2": np.float64(np.inf),
+    }
+    resumed_from = None
+    if checkpoint is not None:
+        got = checkpoint.latest()
+        if got is not None:
+            resumed_from, blob = got
+            if not isinstance(blob, (bytes, bytearray)):
+                raise ValueError("train_predictor: checkpoint.latest() must return (step, bytes)")
+            state = flax.serialization.from_bytes(state, bytes(blob))
+            state["stage"], state["step"], state["bad"] = int(state["stage"]), int(state["step"]), int(state["bad"])
+
+    def gstep():
+        return state["step"] if state["stage"] == 1 else tc.coarse_steps + state["step"]
+
+    def save():
+        if checkpoint is not None:
+            checkpoint.save(gstep(), flax.serialization.to_bytes(state))
+
+    def evaluate(stage):
+        """Held-out/train losses of the current parameters: (metrics dict, held-out loss or None)."""
+        metrics, hv = {}, None
+        if stage == 1:
+            metrics["pretrain/coarse_train"] = _eval(sse_coarse, H_tr_eval, Y_tr_eval, EVAL_CHUNK,
+                                                     state["coarse"], refined=False)
+            if has_val:
+                hv = _eval(sse_coarse, H_val, Y_val, EVAL_CHUNK, state["coarse"], refined=False)
+                metrics["pretrain/coarse_heldout"] = hv
+        else:
+            metrics["pretrain/refine_train"] = _eval(sse, H_tr_eval, Y_tr_eval, EVAL_CHUNK, state["coarse"],
+                                                     state["refine"], refined=True)[1]
+            if has_val:
+                c, hv = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], refined=True)
+                metrics.update({"pretrain/refine_heldout": hv, "pretrain/heldout_coarse_mse": c,
+                                "pretrain/heldout_refined_mse": hv})
+        return metrics, hv
+
+    t0 = time.perf_counter()
+    for stage, total in ((1, tc.coarse_steps), (2, tc.refine_train_steps)):
+        if state["stage"] > stage:
+            continue
+        key = "coarse" if stage == 1 else "refine"
+        if state["step"] == 0 and total > 0:
+            log(gstep(), evaluate(stage)[0])  # the curve's starting point (not used for early stopping)
+        while state["step"] < total:
+            if should_stop():
+                save()
+                return _params_of(state), {"interrupted": True, "stage": state["stage"], "step": state["step"],
+                                           "resumed_from": resumed_from}
+            idx = np.random.default_rng([seed, stage, state["step"]]).integers(0, len(H_train), tc.batch_size)
+            H, Y = H_train[idx], Y_train[idx]
+            if stage == 1:
+                state["coarse"], state["opt1"], _ = step1(state["coarse"], state["opt1"], H, Y)
+            else:
+                state["refine"], state["opt2"], _ = step2(state["refine"], state["opt2"], state["coarse"], H, Y)
+            state["step"] += 1
+            s = state["step"]
+            if s % tc.eval_every == 0 or s == total:
+                metrics, hv = evaluate(stage)
+                log(gstep(), metrics)
+                if has_val:
+                    if hv < float(state["best_loss"]):
+                        state["best_loss"], state[f"best_{stage}"], state["bad"] = np.float64(hv), state[key], 0
+                    else:
+                        state["bad"] += 1
+                    if state["bad"] >= tc.patience:
+                        state[f"stopped_early_{stage}"] = True
+                        break
+            if s % tc.checkpoint_every == 0:
+                save()
+        # end of stage: keep the best parameters, reset the early-stopping state for the next stage
+        if has_val and np.isfinite(float(state["best_loss"])):
+            state[key] = state[f"best_{stage}"]
+        state[f"steps_{stage}"] = state["step"]
+        state[f"best_loss_{stage}"] = state["best_loss"]
+        state["stage"], state["step"] = stage + 1, 0
+        state["best_loss"], state["bad"] = np.float64(np.inf), 0
+        save()
+
+    info = {"interrupted": False, "resumed_from": resumed_from, "state_dim": D,
+            "n_train": int(len(H_train)), "n_heldout": int(len(H_val)) if has_val else 0,
+            "coarse_steps_run": int(state["steps_1"]), "refine_steps_run": int(state["steps_2"]),
+            "coarse_stopped_early": bool(state["stopped_early_1"]), "refine_stopped_early": bool(state["stopped_early_2"]),
+            "wall_s": time.perf_counter() - t0}
+    if has_val:
+        c, r = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], refined=True)
+        info.update({"heldout_coarse_mse": c, "heldout_refined_mse": r})
+    return _params_of(state), info
+
+
+def _params_of(state) -> dict:
+    return {"coarse": state["coarse"], "refine": state["refine"]}

@@ -1,0 +1,139 @@
+"""History/future windows for the high-level predictor (Sec. 3.1, Eqs. 1-2; Sec. 3.3).
+
+A clip's state is ``x_t = concat(qpos_t, qvel_t)`` (T, D). The window at anchor ``t`` (with
+``n_hist <= t <= T - n_fut``) is the history ``H = x[t-n_hist:t]`` and the future ``Y = x[t:t+n_fut]``.
+Windows are built per clip, so none crosses a clip boundary.
+
+Inputs are "clips": a (T, D) state array, a ``(qpos, qvel)`` pair, or any object with ``qpos`` and
+``qvel`` attributes (``sdo.data.dataset.Trajectory``). Nothing here imports ``sdo.data``.
+
+Normalisation is ``(x - mean) / std`` with ``std`` floored at ``STD_FLOOR`` (1e-3, in the state's
+physical units: m, rad, m/s, rad/s, quaternion components). A dimension that never moves in the corpus
+(a joint held still) would otherwise get a 1e-6 scale and turn numerical noise into huge normalised
+values; 1e-3 is far below any moving joint's spread, so every moving dimension keeps its true scale.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+STD_FLOOR = 1e-3
+
+
+def clip_states(clip: Any, where: str = "clip") -> np.ndarray:
+    """The (T, D) float64 state of one clip (see the module docstring for accepted forms)."""
+    if hasattr(clip, "qpos") and hasattr(clip, "qvel"):
+        qpos, qvel = clip.qpos, clip.qvel
+    elif isinstance(clip, tuple) and len(clip) == 2:
+        qpos, qvel = clip
+    else:
+        x = np.asarray(clip, dtype=np.float64)
+        if x.ndim != 2:
+            raise ValueError(f"{where}: state must be (T, D), got shape {x.shape}")
+        return x
+    qpos, qvel = np.asarray(qpos, np.float64), np.asarray(qvel, np.float64)
+    if qpos.ndim != 2 or qvel.ndim != 2 or len(qpos) != len(qvel):
+        raise ValueError(f"{where}: qpos {qpos.shape} and qvel {qvel.shape} must be (T, nq) and (T, nv)")
+    return np.concatenate([qpos, qvel], axis=1)
+
+
+def _all_states(clips: Sequence[Any]) -> list[np.ndarray]:
+    xs = [clip_states(c, f"clip {i}") for i, c in enumerate(clips)]
+    if not xs:
+        raise ValueError("windows: no clips given")
+    dims = {x.shape[1] for x in xs}
+    if len(dims) != 1:
+        raise ValueError(f"windows: clips have different state dimensions {sorted(dims)}")
+    return xs
+
+
+def state_stats(clips: Sequence[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension mean and std (population, floored at STD_FLOOR) over every frame of ``clips``."""
+    x = np.concatenate(_all_states(clips), axis=0)
+    if not np.all(np.isfinite(x)):
+        raise ValueError("state_stats: clips contain non-finite states")
+    return x.mean(axis=0), np.maximum(x.std(axis=0), STD_FLOOR)
+
+
+def normalise(x, mean, std):
+    """``(x - mean) / max(std, STD_FLOOR)``: the model-space state (Eq. 2's x tilde)."""
+    return (x - mean) / np.maximum(std, STD_FLOOR)
+
+
+def denormalise(x, mean, std):
+    """Inverse of :func:`normalise`."""
+    return x * np.maximum(std, STD_FLOOR) + mean
+
+
+def window_counts(clips: Sequence[Any], n_hist: int = 3, n_fut: int = 30) -> list[int]:
+    """Number of windows each clip gives: ``max(0, T - n_hist - n_fut + 1)``."""
+    return [max(0, len(x) - n_hist - n_fut + 1) for x in _all_states(clips)]
+
+
+def make_windows(
+    clips: Sequence[Any],
+    n_hist: int = 3,
+    n_fut: int = 30,
+    mean=None,
+    std=None,
+    dtype=np.float32,
+) -> tuple[np.ndarray, np.ndarray]:
+    """History ``H`` (B, n_hist, D) and future ``Y`` (B, n_fut, D) windows of every clip, clip by clip.
+
+    Windows appear in clip order, anchors ascending within a clip. With ``mean``/``std`` the windows
+    are normalised (:func:`normalise`); both or neither must be given.
+    """
+    if n_hist < 1 or n_fut < 1:
+        raise ValueError(f"make_windows: n_hist={n_hist} and n_fut={n_fut} must be >= 1")
+    if (mean is None) != (std is None):
+        raise ValueError("make_windows: give both mean and std, or neither")
+    xs = _all_states(clips)
+    D = xs[0].shape[1]
+    Hs, Ys = [], []
+    for x in xs:
+        n = len(x) - n_hist - n_fut + 1
+        if n <= 0:
+            continue
+        if mean is not None:
+            x = normalise(x, mean, std)
+        anchors = np.arange(n_hist, n_hist + n)
+        Hs.append(x[anchors[:, None] + np.arange(-n_hist, 0)[None, :]])
+        Ys.append(x[anchors[:, None] + np.arange(n_fut)[None, :]])
+    if not Hs:
+        return np.zeros((0, n_hist, D), dtype), np.zeros((0, n_fut, D), dtype)
+    return np.concatenate(Hs).astype(dtype), np.concatenate(Ys).astype(dtype)
+
+
+def split_windows(
+    counts: Sequence[int], heldout_fraction: float, seed: int, n_hist: int = 3, n_fut: int = 30
+) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic train / held-out split of the windows of :func:`make_windows`, by contiguous blocks.
+
+    Overlapping windows share frames, so a random per-window split would leak held-out frames into
+    training. Per clip with ``n`` windows, one contiguous block of ``ceil(heldout_fraction * n)``
+    windows is held out; its start is drawn from ``numpy.random.default_rng([seed, clip_index])``.
+    The ``n_hist + n_fut - 1`` windows on each side of the block share frames with it and are dropped,
+    so no frame of a held-out window appears in any training window. A clip too short to hold a block
+    and a clean gap (``n < 2 * gap + 2``) goes entirely to training. Returns index arrays into the
+    concatenated windows (train, heldout), both ascending.
+    """
+    if not 0.0 <= heldout_fraction < 1.0:
+        raise ValueError(f"split_windows: heldout_fraction must be in [0, 1), got {heldout_fraction}")
+    gap = n_hist + n_fut - 1
+    train, held = [], []
+    offset = 0
+    for ci, n in enumerate(counts):
+        idx = np.arange(offset, offset + n)
+        offset += n
+        k = int(np.ceil(heldout_fraction * n))
+        if k == 0 or n < 2 * gap + 2 or n - k - gap < 1:
+            train.append(idx)
+            continue
+        start = int(np.random.default_rng([seed, ci]).integers(0, n - k + 1))
+        held.append(idx[start : start + k])
+        keep = np.ones(n, bool)
+        keep[max(0, start - gap) : start + k + gap] = False
+        train.append(idx[keep])
+    cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0, np.int64)  # noqa: E731
+    return cat(train), cat(held)

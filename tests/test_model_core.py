@@ -1,0 +1,159 @@
+"""Predictor: windows, shapes, determinism, overfitting a tiny corpus, bit-exact checkpoint resume."""
+import numpy as np
+import pytest
+
+from sdo.config import PredictorConfig, PredictorTrainConfig
+from sdo.model import (
+    PredictorBundle, make_windows, param_count, predict, split_windows, state_stats, train_predictor, window_counts,
+)
+
+TINY = PredictorConfig(n_hist=3, n_fut=8, d_model=32, heads=2, enc_layers=1, dec_layers=1, ff_dim=64, latent_dim=16,
+                       latent_hidden=32, refine_steps=4, refine_blocks=2, refine_hidden=64, time_dim=16)
+TRAIN = PredictorTrainConfig(batch_size=32, learning_rate=3e-3, weight_decay=0.0, coarse_steps=240,
+                             refine_train_steps=60, eval_every=20, patience=100, checkpoint_every=50)
+N_HINGE = 4
+NQ, NV = 7 + N_HINGE, 6 + N_HINGE
+QUAT_BLOCKS = np.array([[3, 4, 5, 6]])
+POS_IDX = np.array([0, 1, 2] + list(range(7, NQ)))
+
+
+def synthetic_clip(T, phase=0.0, speed=1.0, rate=100.0):
+    """A smooth (qpos (T, NQ), qvel (T, NV)) clip: sines, a unit root quaternion turning about z."""
+    t = np.arange(T) / rate
+    w = 2 * np.pi * speed
+    qpos = np.zeros((T, NQ))
+    qvel = np.zeros((T, NV))
+    qpos[:, 0] = 0.8 * t * speed
+    qpos[:, 1] = 0.1 * np.sin(w * t + phase)
+    qpos[:, 2] = 0.9 + 0.03 * np.cos(2 * w * t + phase)
+    yaw = 0.5 * np.sin(0.5 * w * t + phase)
+    qpos[:, 3], qpos[:, 6] = np.cos(yaw / 2), np.sin(yaw / 2)
+    qvel[:, 0] = 0.8 * speed
+    qvel[:, 1] = 0.1 * w * np.cos(w * t + phase)
+    qvel[:, 2] = -0.06 * w * np.sin(2 * w * t + phase)
+    qvel[:, 5] = 0.25 * w * np.cos(0.5 * w * t + phase)
+    for j in range(N_HINGE):
+        a, f = 0.3 + 0.1 * j, 1.0 + 0.5 * j
+        qpos[:, 7 + j] = a * np.sin(f * w * t + phase + j)
+        qvel[:, 6 + j] = a * f * w * np.cos(f * w * t + phase + j)
+    return qpos, qvel
+
+
+def corpus(n=3, T=60):
+    return [synthetic_clip(T, phase=0.7 * i, speed=1.0 + 0.2 * i) for i in range(n)]
+
+
+class MemCkpt:
+    """An in-memory checkpoint store with the RunContext.ckpt interface."""
+
+    def __init__(self):
+        self.saved = []
+
+    def save(self, step, blob):
+        self.saved.append((step, bytes(blob)))
+
+    def latest(self):
+        return self.saved[-1] if self.saved else None
+
+
+@pytest.fixture(scope="module")
+def data():
+    clips = corpus()
+    mean, std = state_stats(clips)
+    H, Y = make_windows(clips, TINY.n_hist, TINY.n_fut, mean, std)
+    tr, ho = split_windows(window_counts(clips, TINY.n_hist, TINY.n_fut), 0.15, seed=0,
+                           n_hist=TINY.n_hist, n_fut=TINY.n_fut)
+    return dict(clips=clips, mean=mean, std=std, H=H, Y=Y, tr=tr, ho=ho)
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    logs = []
+    params, info = train_predictor(data["H"][data["tr"]], data["Y"][data["tr"]], data["H"][data["ho"]],
+                                   data["Y"][data["ho"]], TINY, TRAIN, seed=0, log=lambda s, d: logs.append((s, d)))
+    return params, info, logs
+
+
+def test_windows_never_cross_clips_and_split_does_not_leak():
+    clips = [np.arange(40 * 2, dtype=float).reshape(40, 2), 1000 + np.arange(50 * 2, dtype=float).reshape(50, 2)]
+    H, Y = make_windows(clips, 3, 8)
+    assert H.shape == (40 - 10 + 50 - 10, 3, 2) and Y.shape == (len(H), 8, 2)
+    # a window is contiguous frames of one clip: consecutive rows differ by one frame (2 numbers)
+    full = np.concatenate([H, Y], axis=1)[..., 0]
+    assert np.all(np.diff(full, axis=1) == 2)
+    counts = window_counts(clips, 3, 8)
+    tr, ho = split_windows(counts, 0.2, seed=3, n_hist=3, n_fut=8)
+    assert len(np.intersect1d(tr, ho)) == 0 and len(ho) > 0
+    frames = lambda idx: {(int(f >= 1000), float(f)) for f in full[idx].ravel()}  # noqa: E731
+    assert not frames(tr) & frames(ho)
+    assert np.array_equal(split_windows(counts, 0.2, 3, 3, 8)[1], ho)
+    with pytest.raises(ValueError, match="state dimensions"):
+        make_windows([np.zeros((20, 2)), np.zeros((20, 3))], 3, 8)
+
+
+def test_shapes_and_refiner_deterministic(data, trained):
+    params, _, _ = trained
+    H = data["H"][:5]
+    out = predict(params, TINY, H)
+    D = NQ + NV
+    assert out["z"].shape == (5, TINY.latent_dim)
+    assert out["coarse"].shape == (5, TINY.n_fut, D) and out["refined"].shape == (5, TINY.n_fut, D)
+    again = predict(params, TINY, H)
+    for k in out:
+        assert np.array_equal(np.asarray(out[k]), np.asarray(again[k]))
+    with pytest.raises(ValueError, match="H must be"):
+        predict(params, TINY, H[:, :2])
+
+
+def test_tiny_model_overfits(trained):
+    _, info, logs = trained
+    coarse = [d["pretrain/coarse_train"] for _, d in logs if "pretrain/coarse_train" in d]
+    assert coarse[-1] < coarse[0] / 10, coarse
+    assert any("pretrain/heldout_refined_mse" in d and "pretrain/heldout_coarse_mse" in d for _, d in logs)
+    assert {"pretrain/coarse_heldout", "pretrain/refine_train", "pretrain/refine_heldout"} <= set().union(
+        *[d.keys() for _, d in logs])
+    assert info["coarse_steps_run"] > 0 and info["refine_steps_run"] > 0
+
+
+def test_resume_is_bit_identical(data, trained):
+    params, info, logs = trained
+    ck = MemCkpt()
+    calls = {"n": 0}
+    stops = {70, 275}  # one interruption in each stage (global steps)
+
+    def should_stop():
+        calls["n"] += 1
+        return calls["n"] in stops
+
+    args = (data["H"][data["tr"]], data["Y"][data["tr"]], data["H"][data["ho"]], data["Y"][data["ho"]], TINY, TRAIN)
+    res_logs = []
+    p, i = train_predictor(*args, seed=0, checkpoint=ck, should_stop=should_stop, log=lambda s, d: res_logs.append((s, d)))
+    n_interrupts = 0
+    while i["interrupted"]:
+        n_interrupts += 1
+        p, i = train_predictor(*args, seed=0, checkpoint=ck, should_stop=should_stop,
+                               log=lambda s, d: res_logs.append((s, d)))
+    assert n_interrupts == 2 and i["resumed_from"] is not None
+    import jax
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(p)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    assert i["heldout_refined_mse"] == info["heldout_refined_mse"]
+    assert res_logs[-1] == logs[-1]
+
+
+def test_bundle_roundtrip_and_refuses_corruption(data, trained):
+    params, _, _ = trained
+    b = PredictorBundle(TINY, NQ + NV, data["mean"], data["std"], params)
+    blob = b.to_bytes()
+    b2 = PredictorBundle.from_bytes(blob)
+    assert b2.fingerprint == b.fingerprint and np.array_equal(b2.state_std, b.state_std)
+    out1, out2 = b.predict(data["H"][:3]), b2.predict(data["H"][:3])
+    assert np.array_equal(np.asarray(out1["refined"]), np.asarray(out2["refined"]))
+    with pytest.raises(ValueError, match="not a readable predictor"):
+        PredictorBundle.from_bytes(blob[: len(blob) // 2])
+
+
+def test_full_size_parameter_count():
+    n = param_count(PredictorConfig(), NQ + NV)
+    assert n["total"] == n["coarse"] + n["refine"] and 40e6 < n["total"] < 80e6
+
