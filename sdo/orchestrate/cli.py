@@ -1,0 +1,110 @@
+"""``sdo-run``: run, dry-run, sync or show the status of a study.
+
+    sdo-run SPEC [--dry-run] [--json] [--store DIR] [--executor inprocess|ray] [--ray-address ADDR]
+                 [--tracking-uri URI] [--no-mlflow] [--set k=v ...] [--only STAGE]
+                 [--stages-module MOD ...] [--retry-failed]
+    sdo-run sync SPEC [--store DIR] [--tracking-uri URI] [--set k=v ...]
+    sdo-run status SPEC [--store DIR] [--json] [--set k=v ...]
+
+Exit codes: 0 done, 1 some run failed, 2 refused input (one line on stderr, nothing written),
+130 interrupted (resumable: run the same command again).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .runner import EXIT_USAGE, EngineError
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("spec", help="a study spec (YAML)")
+    p.add_argument("--store", default="runs", help="run store directory (default ./runs)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="override a spec field before validation, e.g. stages[2].ppo.num_envs=64 or formal.seeds=[0,1]")
+    p.add_argument("--only", default=None, metavar="STAGE", help="only this stage and what it needs")
+
+
+def _parser(cmd: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"sdo-run{'' if cmd == 'run' else ' ' + cmd}",
+                                description=__doc__.split("\n\n")[0])
+    _common(p)
+    if cmd in ("run", "status"):
+        p.add_argument("--json", action="store_true", help="print the plan as JSON")
+    if cmd == "run":
+        p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
+        p.add_argument("--executor", choices=["auto", "inprocess", "ray"], default="auto",
+                       help="default: ray where it is installed, else inprocess")
+        p.add_argument("--ray-address", default=None, help="connect to a Ray cluster (default: start a local one)")
+        p.add_argument("--stages-module", action="append", default=[], metavar="MOD",
+                       help="extra module (dotted name or .py path) registering stage functions")
+        p.add_argument("--retry-failed", action="store_true", help="run failed runs again")
+    if cmd in ("run", "sync"):
+        p.add_argument("--tracking-uri", default="sqlite:///mlflow.db", help="MLflow tracking URI")
+    if cmd == "run":
+        p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
+    return p
+
+
+def _refuse(msg: str) -> int:
+    sys.stderr.write(msg.rstrip().replace("\n", " ") + "\n")
+    return EXIT_USAGE
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cmd = argv[0] if argv and argv[0] in ("sync", "status") else "run"
+    if cmd != "run":
+        argv = argv[1:]
+    args = _parser(cmd).parse_args(argv)
+    from .executors import ExecutorError
+    from .registry import RegistryError
+    from .spec import SpecError
+
+    try:
+        if cmd == "sync":
+            from .runner import sync_study
+
+            n = sync_study(args.spec, overrides=args.overrides, store=args.store, tracking_uri=args.tracking_uri,
+                           only=args.only)
+            print(f"synced {n} runs into {args.tracking_uri}")
+            return 0
+        if cmd == "status" or args.dry_run:
+            from .plan import make_plan
+            from .progress import print_plan
+            from .spec import load_study
+            from .store import RunStore
+
+            study = load_study(args.spec, args.overrides)
+            if args.only and args.only not in study.stages:
+                raise SpecError(args.spec, "--only", f"unknown stage '{args.only}'")
+            plan = make_plan(study, RunStore(args.store), only=args.only)
+            if args.json:
+                json.dump(plan.to_json(), sys.stdout, indent=1)
+                sys.stdout.write("\n")
+            else:
+                print_plan(plan)
+            return 0
+        from .runner import run_study
+
+        res = run_study(args.spec, overrides=args.overrides, store=args.store, executor=args.executor,
+                        ray_address=args.ray_address, tracking_uri=None if args.no_mlflow else args.tracking_uri,
+                        only=args.only, stages_modules=args.stages_module, retry_failed=args.retry_failed,
+                        handle_sigint=True)
+        return res.exit_code
+    except (SpecError, RegistryError, ExecutorError, EngineError) as e:
+        return _refuse(str(e))
+    except ValueError as e:  # e.g. a corrupt lock file
+        return _refuse(f"{args.spec}: {e}")
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted\n")
+        return 130
+
+
+def run_main() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    run_main()

@@ -1,0 +1,72 @@
+"""RunContext: what a stage function sees of one run, and the two exceptions it may raise."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from .store import Checkpoints, RunDir
+
+
+class RunFailed(Exception):
+    """Raised by a stage when a run cannot succeed (e.g. NaN physics): recorded as failed, not retried."""
+
+    def __init__(self, reason: str):
+        self.reason = " ".join(str(reason).split())
+        super().__init__(self.reason)
+
+
+class Interrupted(Exception):
+    """Raised by a stage after ``should_stop()`` turned true and it saved a checkpoint."""
+
+
+@dataclass
+class RunContext:
+    key: str
+    stage: str
+    kind: str
+    condition: str
+    seed: int
+    params: dict
+    config: dict  # the run's resolved config (JSON), e.g. {"ppo": {...}, "env": {...}, "sdo": {...}}
+    cfg: Any  # the same, typed: cfg.ppo is a sdo.config.PPOConfig, ...
+    run_dir: Path
+    inputs: dict[str, Path | list[Path]]
+    _run: RunDir = field(repr=False, default=None)
+    _stop: Callable[[], bool] = field(repr=False, default=lambda: False)
+    _on_progress: Callable[["RunContext", float, float | None, dict], None] | None = field(repr=False, default=None)
+    _last_progress_write: float = field(repr=False, default=0.0)
+    resumed_from: int | None = None  # checkpoint step at start (None: fresh)
+
+    @property
+    def ckpt(self) -> Checkpoints:
+        return self._run.ckpt
+
+    def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
+        self._run.append_metrics(step, metrics)
+
+    def write_artifact(self, name: str, data: bytes | str | Path, *, log: bool = False) -> Path:
+        """Store an artifact atomically (sha256 in artifacts.json); ``log=True`` also sends it to MLflow."""
+        return self._run.write_artifact(name, data, log=log)
+
+    def artifact_path(self, name: str) -> Path:
+        return self._run.artifacts_dir / name
+
+    def progress(self, done: float, total: float | None = None, **info) -> None:
+        t = time.monotonic()
+        if t - self._last_progress_write > 0.5 or (total is not None and done >= total):
+            self._last_progress_write = t
+            self._run.write_progress(done, total, info)
+        if self._on_progress is not None:
+            self._on_progress(self, done, total, info)
+
+    def should_stop(self) -> bool:
+        return bool(self._stop())
+
+    def check_stop(self, step: int | None = None, state: Any = None) -> None:
+        """If a stop was asked: save ``state`` at ``step`` (when given) and raise Interrupted."""
+        if self.should_stop():
+            if step is not None and state is not None:
+                self.ckpt.save(step, state)
+            raise Interrupted(f"run {self.key} stopped at step {step}")

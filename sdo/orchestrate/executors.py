@@ -1,0 +1,274 @@
+"""Executors: run tasks (groups of runs of one stage) in this process or as Ray tasks.
+
+A task is executed by :func:`run_group`, a plain function that only needs the store directory:
+it opens each run (resuming from its last checkpoint, truncating metrics past it), calls the stage
+function, and records done / failed / partial in the store. The store is the source of truth, so
+a Ray task that is retried after its worker died simply resumes.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+from .context import Interrupted, RunContext, RunFailed
+from .registry import get_stage
+from .spec import typed_run_config
+from .store import RunStore
+
+
+class ExecutorError(Exception):
+    """Refused before anything ran (e.g. GPUs asked where the cluster has none): exit 2."""
+
+
+def _payload(run, study_name: str, store: RunStore) -> dict:
+    """What a worker needs to execute one planned run (JSON-able)."""
+    inputs = {}
+    for name, ref in run.inputs.items():
+        if "path" in ref:
+            inputs[name] = ref["path"]
+        else:
+            paths = [str(store.root / k) for k in ref["runs"]]
+            inputs[name] = paths[0] if len(paths) == 1 else paths
+    return {
+        "key": run.key, "stage": run.stage, "kind": run.kind, "condition": run.condition, "seed": run.seed,
+        "params": run.params, "config": run.config, "identity": run.identity, "inputs": inputs,
+        "round": run.round, "study": study_name, "resources": run.resources,
+    }
+
+
+def _stop_checker(store: RunStore, flag: threading.Event | None) -> Callable[[], bool]:
+    last = [0.0, False]
+
+    def stop() -> bool:
+        if flag is not None and flag.is_set():
+            return True
+        t = time.monotonic()
+        if t - last[0] > 0.2:
+            last[0] = t
+            last[1] = store.stop_file.exists()
+        return last[1]
+
+    return stop
+
+
+def run_group(store_root: str, runs: list[dict], modules: list[str], sys_path: list[str] | None = None,
+              stop_flag: threading.Event | None = None, on_progress: Callable | None = None,
+              on_start: Callable | None = None) -> list[dict]:
+    """Execute one task; returns ``[{key, status, reason}]`` (status: done | failed | partial)."""
+    for p in sys_path or []:
+        if p not in sys.path:
+            sys.path.insert(0, p)
+    store = RunStore(store_root)
+    stop = _stop_checker(store, stop_flag)
+    outcomes: dict[str, dict] = {}
+    ctxs: list[RunContext] = []
+    sf = get_stage(runs[0]["kind"], modules)
+    for r in runs:
+        rd = store.run(r["key"])
+        if rd.state() == "done":
+            outcomes[r["key"]] = {"key": r["key"], "status": "done", "reason": None}
+            continue
+        rd.init({**r["identity"], "stage": r["stage"], "study": r["study"], "round": r["round"],
+                 "resources": r["resources"]})
+        step = rd.ckpt.latest_step()
+        rd.truncate_metrics(step)
+        (rd.path / "results.json").unlink(missing_ok=True)
+        rd.set_status("running", resumed_from=step)
+        ctxs.append(RunContext(
+            key=r["key"], stage=r["stage"], kind=r["kind"], condition=r["condition"], seed=r["seed"],
+            params=r["params"], config=r["config"], cfg=typed_run_config(r["kind"], r["config"]),
+            run_dir=rd.path,
+            inputs={k: ([Path(x) for x in v] if isinstance(v, list) else Path(v)) for k, v in r["inputs"].items()},
+            _run=rd, _stop=stop, _on_progress=on_progress, resumed_from=step,
+        ))
+    if on_start is not None:
+        on_start([c.key for c in ctxs])
+
+    def finish(ctx: RunContext, res: Any) -> None:
+        rd = ctx._run
+        if isinstance(res, RunFailed):
+            rd.set_status("failed", reason=res.reason)
+            outcomes[ctx.key] = {"key": ctx.key, "status": "failed", "reason": res.reason}
+            return
+        if not isinstance(res, dict):
+            reason = f"stage function returned {type(res).__name__}, expected a results dict"
+            rd.set_status("failed", reason=reason)
+            outcomes[ctx.key] = {"key": ctx.key, "status": "failed", "reason": reason}
+            return
+        rd.write_results(res)
+        rd.set_status("done")
+        outcomes[ctx.key] = {"key": ctx.key, "status": "done", "reason": None}
+
+    def abort(pending: list[RunContext], exc: BaseException) -> None:
+        for ctx in pending:
+            rd = ctx._run
+            if isinstance(exc, (Interrupted, KeyboardInterrupt)):
+                rd.set_status("partial", reason="interrupted")
+                outcomes[ctx.key] = {"key": ctx.key, "status": "partial", "reason": "interrupted"}
+            else:
+                reason = exc.reason if isinstance(exc, RunFailed) else f"{type(exc).__name__}: {exc}"
+                if not isinstance(exc, RunFailed):
+                    (rd.path / "error.txt").write_text("".join(traceback.format_exception(exc)))
+                rd.set_status("failed", reason=reason)
+                outcomes[ctx.key] = {"key": ctx.key, "status": "failed", "reason": reason}
+
+    if ctxs and sf.grouped:
+        try:
+            results = sf.fn(ctxs)
+            if not isinstance(results, (list, tuple)) or len(results) != len(ctxs):
+                raise TypeError(f"grouped stage '{sf.kind}' must return one result per run ({len(ctxs)})")
+            for ctx, res in zip(ctxs, results):
+                finish(ctx, res)
+        except BaseException as e:  # noqa: BLE001 - recorded in the store, then re-raised if fatal
+            abort([c for c in ctxs if c.key not in outcomes], e)
+            if isinstance(e, KeyboardInterrupt) or not isinstance(e, Exception):
+                raise
+    else:
+        for i, ctx in enumerate(ctxs):
+            try:
+                finish(ctx, sf.fn(ctx))
+            except BaseException as e:  # noqa: BLE001
+                pending = [ctx] + (ctxs[i + 1:] if isinstance(e, (Interrupted, KeyboardInterrupt)) or not isinstance(e, Exception) else [])
+                abort(pending, e)
+                if isinstance(e, KeyboardInterrupt) or not isinstance(e, Exception):
+                    raise
+                if isinstance(e, Interrupted):
+                    break
+    return [outcomes[r["key"]] for r in runs if r["key"] in outcomes]
+
+
+# ---------------------------------------------------------------------------------- in-process
+class InProcessExecutor:
+    """Runs each task in the driver process, one at a time (the GPU machine's executor)."""
+
+    name = "inprocess"
+
+    def __init__(self, modules: list[str]):
+        self.modules = modules
+        self.stop_flag = threading.Event()
+
+    def start(self) -> None:
+        pass
+
+    def check_resources(self, tasks_resources: list[dict]) -> None:
+        pass  # the stage itself sees the local devices
+
+    def run(self, store: RunStore, payloads: list[dict], on_progress=None, on_start=None) -> list[dict]:
+        return run_group(str(store.root), payloads, self.modules, None, self.stop_flag, on_progress, on_start)
+
+    def request_stop(self) -> None:
+        self.stop_flag.set()
+
+    def shutdown(self) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------------------- Ray
+def _ray_task(store_root: str, runs: list[dict], modules: list[str], sys_path: list[str]) -> list[dict]:
+    return run_group(store_root, runs, modules, sys_path)
+
+
+def gpu_env(num_gpus: float) -> dict[str, str]:
+    """Env vars of a task: JAX's memory fraction from the GPU share asked (0.9 of it, so 0.5 GPU ->
+    0.45), or JAX_PLATFORMS=cpu for CPU tasks (they would otherwise see every GPU)."""
+    env: dict[str, str] = {}
+    if num_gpus <= 0:
+        env["JAX_PLATFORMS"] = "cpu"
+    else:
+        env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 * min(num_gpus, 1.0):.3g}"
+    for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        if os.environ.get(k):
+            env[k] = os.environ[k]
+    return env
+
+
+class RayExecutor:
+    """Ray tasks: local ``ray.init()`` by default, ``address`` for a cluster."""
+
+    name = "ray"
+
+    def __init__(self, modules: list[str], address: str | None = None, init_kwargs: dict | None = None,
+                 max_retries: int = 3):
+        self.modules = modules
+        self.address = address
+        self.init_kwargs = init_kwargs or {}
+        self.max_retries = max_retries
+        self.inflight: dict[Any, list[str]] = {}
+        self._started_here = False
+
+    def start(self) -> None:
+        import ray
+
+        if not ray.is_initialized():
+            kw = {"include_dashboard": False, "log_to_driver": True, **self.init_kwargs}
+            ray.init(address=self.address, **kw)
+            self._started_here = True
+        self._remote = ray.remote(_ray_task)
+
+    def check_resources(self, tasks_resources: list[dict]) -> None:
+        """Fail at once where a task asks more GPU (or CPU) than any node has: Ray would wait forever."""
+        import ray
+
+        total = ray.cluster_resources()
+        nodes = [n for n in ray.nodes() if n.get("Alive")]
+        max_gpu = max((n["Resources"].get("GPU", 0.0) for n in nodes), default=0.0)
+        max_cpu = max((n["Resources"].get("CPU", 0.0) for n in nodes), default=0.0)
+        for tr in tasks_resources:
+            g, c = tr["num_gpus"], tr["num_cpus"]
+            if g > 0 and max_gpu <= 0:
+                raise ExecutorError(
+                    f"stage '{tr['stage']}' asks for {g:g} GPU per task but the Ray cluster has no GPU "
+                    f"(cluster resources: CPU={total.get('CPU', 0):g}); use --executor inprocess or a GPU cluster")
+            if g > max_gpu:
+                raise ExecutorError(
+                    f"stage '{tr['stage']}' asks for {g:g} GPU per task but the largest Ray node has {max_gpu:g}")
+            if c > max_cpu:
+                raise ExecutorError(
+                    f"stage '{tr['stage']}' asks for {c:g} CPU per task but the largest Ray node has {max_cpu:g}")
+
+    def submit(self, store: RunStore, payloads: list[dict]) -> Any:
+        res = payloads[0]["resources"]
+        ref = self._remote.options(
+            num_gpus=res["num_gpus"], num_cpus=res["num_cpus"], max_retries=self.max_retries,
+            retry_exceptions=False, runtime_env={"env_vars": gpu_env(res["num_gpus"])},
+            name=f"sdo:{payloads[0]['stage']}:{payloads[0]['key']}",
+        ).remote(str(store.root), payloads, self.modules, [os.getcwd()] + [p for p in sys.path if p])
+        self.inflight[ref] = [p["key"] for p in payloads]
+        return ref
+
+    def wait(self, timeout: float) -> list[tuple[list[str], list[dict] | BaseException]]:
+        import ray
+
+        if not self.inflight:
+            return []
+        ready, _ = ray.wait(list(self.inflight), num_returns=1, timeout=timeout)
+        done = []
+        for ref in ready:
+            keys = self.inflight.pop(ref)
+            try:
+                done.append((keys, ray.get(ref)))
+            except Exception as e:  # noqa: BLE001 - a task lost for good (retries exhausted)
+                done.append((keys, e))
+        return done
+
+    def cancel_all(self) -> None:
+        import ray
+
+        for ref in list(self.inflight):
+            ray.cancel(ref)
+
+    def shutdown(self) -> None:
+        import ray
+
+        if self._started_here and ray.is_initialized():
+            ray.shutdown()
+
+
+def host() -> str:
+    return socket.gethostname()

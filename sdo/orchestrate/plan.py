@@ -1,0 +1,395 @@
+"""Plan: expand a study's stages into runs (stage x condition x params x seed) and their DAG.
+
+Run identity. ``run_key`` = first 16 hex digits of sha256 over the canonical JSON of::
+
+    {kind, config (the run's resolved config, defaults filled in), condition, params (swept values),
+     seed, code_version, inputs}
+
+where ``inputs`` maps each input name to what the run consumes:
+
+* an upstream stage: the sorted run keys of that stage's runs. Run keys are content hashes of
+  everything that decides those results, so downstream keys are known at plan time (we do NOT wait
+  for upstream outputs to hash them);
+* ``lock`` (a validation stage): the sha256 of the locked SDO values in its lock file; until the
+  lock file exists the downstream runs are ``waiting`` with key ``None`` (printed ``?``), because
+  their config (the SDO values) is not known yet;
+* ``artifact:path``: the file's sha256.
+
+Validation stages sweep a coarse grid; each refine round is a finer grid around the best cell of
+the previous round and is expanded only once that round is finished (until then its runs are shown
+``waiting`` with key ``?``). A stage whose lock file exists is ``frozen``: it runs nothing.
+
+``code_version`` = sha256 over the sorted relative paths and contents of every ``sdo/**/*.py``
+(no git needed; the GPU machine has no .git).
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import subprocess
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from .spec import SWEPT, StageSpec, Study, ValidationStage, canonical_json, sha256_json
+from .store import RunStore, read_json, sha256_file
+
+SDO_ROOT = Path(__file__).resolve().parents[1]
+
+RUNNABLE = ("todo", "partial")
+FINISHED = ("done", "failed")
+
+
+@lru_cache(maxsize=None)
+def _code_version(root: str) -> str:
+    h = hashlib.sha256()
+    base = Path(root)
+    for p in sorted(base.rglob("*.py")):
+        if "__pycache__" in p.parts:
+            continue
+        h.update(p.relative_to(base).as_posix().encode() + b"\0")
+        h.update(p.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def code_version() -> str:
+    return _code_version(str(SDO_ROOT))
+
+
+@lru_cache(maxsize=None)
+def git_sha() -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(SDO_ROOT), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def run_key(identity: dict) -> str:
+    return sha256_json(identity)[:16]
+
+
+def _r(x: float) -> float:
+    """Round swept values to 12 significant digits so refined grids hash stably."""
+    return float(f"{x:.12g}")
+
+
+def refine_axis(values: list[float], best: float, points: int, shrink: float) -> list[float]:
+    """A finer axis around ``best``: ``points`` evenly spaced values over best +- shrink*gap, where
+    gap is the larger spacing to best's neighbours on the previous axis, clipped to that axis' range.
+    An axis with one value stays fixed."""
+    vals = sorted(set(values))
+    if len(vals) == 1:
+        return [vals[0]]
+    i = vals.index(best)
+    gaps = [vals[i] - vals[i - 1]] if i > 0 else []
+    gaps += [vals[i + 1] - vals[i]] if i + 1 < len(vals) else []
+    half = shrink * max(gaps)
+    lo, hi = max(vals[0], best - half), min(vals[-1], best + half)
+    return sorted({_r(lo + (hi - lo) * k / (points - 1)) for k in range(points)} | {_r(best)})
+
+
+@dataclass
+class PlannedRun:
+    key: str | None
+    stage: str
+    kind: str
+    condition: str
+    seed: int
+    params: dict
+    status: str  # done | partial | todo | waiting | failed | blocked
+    resources: dict
+    round: int | None = None
+    config: dict = field(default_factory=dict)
+    identity: dict = field(default_factory=dict)
+    deps: list[str] = field(default_factory=list)  # upstream run keys
+    inputs: dict = field(default_factory=dict)  # name -> {"runs": [keys]} | {"path": str}
+    note: str = ""
+
+    def row(self) -> dict:
+        return {
+            "key": self.key, "stage": self.stage, "kind": self.kind, "condition": self.condition,
+            "seed": self.seed, "params": self.params, "round": self.round, "status": self.status,
+            "resources": self.resources, "note": self.note,
+        }
+
+
+@dataclass
+class StagePlan:
+    name: str
+    kind: str
+    spec: StageSpec
+    runs: list[PlannedRun]
+    status: str  # done | frozen | partial | todo | waiting | failed
+    lock_path: Path | None = None
+    lock: dict | None = None  # the lock file's content (frozen or finished validation)
+    candidates: list[dict] | None = None  # validation: per-cell table once every round is finished
+    ready_to_lock: bool = False
+
+
+@dataclass
+class Plan:
+    study: Study
+    store: RunStore
+    code_version: str
+    stages: dict[str, StagePlan]
+
+    @property
+    def runs(self) -> list[PlannedRun]:
+        return [r for s in self.stages.values() for r in s.runs]
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for r in self.runs:
+            out[r.status] = out.get(r.status, 0) + 1
+        return out
+
+    def runnable(self) -> list[PlannedRun]:
+        return [r for r in self.runs if r.status in RUNNABLE]
+
+    def tasks(self) -> list[list[PlannedRun]]:
+        """Runnable runs grouped by stage (and round) into chunks of the stage's ``group_size``."""
+        out = []
+        for sp in self.stages.values():
+            ready = [r for r in sp.runs if r.status in RUNNABLE]
+            size = sp.spec.model.resources.group_size
+            ready.sort(key=lambda r: (r.round or 0, r.condition, canonical_json(r.params), r.seed))
+            by_round: dict[Any, list[PlannedRun]] = {}
+            for r in ready:
+                by_round.setdefault(r.round, []).append(r)
+            for rs in by_round.values():
+                out += [rs[i:i + size] for i in range(0, len(rs), size)]
+        return out
+
+    def to_json(self) -> dict:
+        return {
+            "study": self.study.name,
+            "spec": str(self.study.file),
+            "spec_hash": self.study.spec_hash(),
+            "code_version": self.code_version,
+            "store": str(self.store.root),
+            "stages": [
+                {"name": s.name, "kind": s.kind, "status": s.status,
+                 "lock_file": str(s.lock_path) if s.lock_path else None, "runs": len(s.runs)}
+                for s in self.stages.values()
+            ],
+            "runs": [r.row() for r in self.runs],
+            "counts": self.counts(),
+        }
+
+
+def read_lock(path: Path) -> dict | None:
+    lock = read_json(path) if path.is_file() else None
+    if lock is None:
+        return None
+    if not isinstance(lock, dict) or not all(k in lock.get("locked", {}) for k in SWEPT):
+        raise ValueError(f"{path}: lock file has no 'locked' values for {', '.join(SWEPT)}")
+    return lock
+
+
+def lock_hash(lock: dict) -> str:
+    return sha256_json({k: lock["locked"][k] for k in SWEPT})
+
+
+def _status(store: RunStore, key: str, deps_state: str) -> str:
+    st = store.run(key).state()
+    if st in ("done", "failed"):
+        return st
+    if deps_state == "blocked":
+        return "blocked"
+    if deps_state != "done":
+        return "waiting"
+    return st
+
+
+def _cell_table(store: RunStore, runs: list[PlannedRun]) -> list[dict]:
+    """Validation cells: mean/std of results['eval_return'] over seeds (failed seeds noted)."""
+    cells: dict[str, dict] = {}
+    for r in runs:
+        c = cells.setdefault(canonical_json(r.params), {
+            **r.params, "round": r.round, "returns": [], "seeds": [], "failed": 0, "runs": []})
+        c["runs"].append({"key": r.key, "seed": r.seed, "status": r.status})
+        if r.status == "done":
+            res = store.run(r.key).results() or {}
+            if "eval_return" not in res:
+                raise ValueError(f"validation run {r.key} results.json has no 'eval_return'")
+            c["returns"].append(float(res["eval_return"]))
+            c["seeds"].append(r.seed)
+        elif r.status == "failed":
+            c["failed"] += 1
+    table = []
+    for c in cells.values():
+        n = len(c["returns"])
+        mean = sum(c["returns"]) / n if n else None
+        std = math.sqrt(sum((x - mean) ** 2 for x in c["returns"]) / (n - 1)) if n > 1 else (0.0 if n else None)
+        table.append({**{k: c[k] for k in (*SWEPT, "round", "seeds", "failed", "runs")},
+                      "mean_eval_return": mean, "std_eval_return": std, "n": n,
+                      "eligible": n > 0 and c["failed"] == 0})
+    return table
+
+
+def select_best(table: list[dict]) -> dict | None:
+    """Selection rule 'max_mean_eval_return' (ties: the earlier cell in grid order)."""
+    best = None
+    for c in table:
+        if c["eligible"] and (best is None or c["mean_eval_return"] > best["mean_eval_return"]):
+            best = c
+    return best
+
+
+def make_plan(study: Study, store: RunStore | str | Path, *, code_version_override: str | None = None,
+              only: str | None = None) -> Plan:
+    store = store if isinstance(store, RunStore) else RunStore(store)
+    cv = code_version_override or code_version()
+    names = study.upstream(only) if only else list(study.stages)
+    stages: dict[str, StagePlan] = {}
+    art_hash: dict[Path, str] = {}
+    for name in names:
+        spec = study.stages[name]
+        m = spec.model
+        res = m.resources.model_dump()
+        base_cfg = {f: getattr(m, f).model_dump(mode="json") for f in m.run_fields()}
+        # ---- inputs
+        inputs_id: dict[str, Any] = {}
+        inputs_ctx: dict[str, Any] = {}
+        deps: list[str] = []
+        deps_state = "done"
+        lock = None
+        for in_name, ref in spec.inputs.items():
+            if ref.kind == "artifact":
+                if ref.path not in art_hash:
+                    art_hash[ref.path] = sha256_file(ref.path)
+                inputs_id[in_name] = "sha256:" + art_hash[ref.path]
+                inputs_ctx[in_name] = {"path": str(ref.path)}
+                continue
+            up = stages[ref.stage]
+            if up.kind == "validation":  # a lock
+                inputs_ctx[in_name] = {"path": str(up.lock_path)}
+                if up.lock is None:
+                    deps_state = "blocked" if up.status == "failed" else "waiting"
+                    inputs_id[in_name] = None
+                else:
+                    lock = up.lock
+                    inputs_id[in_name] = "lock:" + lock_hash(lock)
+                continue
+            keys = [r.key for r in up.runs]
+            inputs_ctx[in_name] = {"runs": keys}
+            if any(k is None for k in keys):
+                deps_state = "waiting" if deps_state == "done" else deps_state
+                inputs_id[in_name] = None
+                continue
+            inputs_id[in_name] = sorted(keys)
+            deps += keys
+            if any(r.status in ("failed", "blocked") for r in up.runs):
+                deps_state = "blocked"
+            elif deps_state == "done" and any(r.status != "done" for r in up.runs):
+                deps_state = "waiting"
+        unknown = any(v is None for v in inputs_id.values())
+
+        def mk(condition: str, params: dict, seed: int, cfg: dict, rnd: int | None = None) -> PlannedRun:
+            if unknown:
+                return PlannedRun(None, name, m.kind, condition, seed, params, "blocked" if deps_state == "blocked" else "waiting",
+                                  res, rnd, cfg, {}, list(deps), inputs_ctx, "needs the lock of its validation stage")
+            ident = {"kind": m.kind, "config": cfg, "condition": condition, "params": params, "seed": seed,
+                     "code_version": cv, "inputs": inputs_id}
+            key = run_key(ident)
+            return PlannedRun(key, name, m.kind, condition, seed, params, _status(store, key, deps_state), res,
+                              rnd, cfg, ident, list(deps), inputs_ctx)
+
+        sp = StagePlan(name, m.kind, spec, [], "todo")
+        if isinstance(m, ValidationStage):
+            sp.lock_path = spec.lock_path()
+            sp.lock = read_lock(sp.lock_path)
+            if sp.lock is not None:
+                sp.status = "frozen"
+                for c in sp.lock.get("candidates", []):  # shown, never run again
+                    for rr in c.get("runs", []):
+                        st = store.run(rr["key"]).state()
+                        sp.runs.append(PlannedRun(rr["key"], name, m.kind, "sdo", rr["seed"],
+                                                  {k: c[k] for k in SWEPT}, st if st in FINISHED else "frozen",
+                                                  res, c.get("round"), note="frozen by lock file"))
+                stages[name] = sp
+                continue
+            axes = {k: [_r(v) for v in getattr(m.grid, k)] for k in SWEPT}
+            all_runs: list[PlannedRun] = []
+            seen: set[str] = set()
+            for rnd in range(m.refine.rounds + 1):
+                cells = [dict(zip(SWEPT, combo)) for combo in itertools.product(*(axes[k] for k in SWEPT))]
+                round_runs = []
+                for cell in cells:
+                    cfg = json.loads(json.dumps(base_cfg))
+                    cfg["sdo"].update(cell)
+                    for seed in m.seeds:
+                        r = mk("sdo", cell, seed, cfg, rnd)
+                        if r.key is not None and r.key in seen:
+                            continue  # the same cell in an earlier round: one run
+                        if r.key is not None:
+                            seen.add(r.key)
+                        round_runs.append(r)
+                all_runs += round_runs
+                if rnd == m.refine.rounds:
+                    break
+                if unknown or any(r.status not in FINISHED for r in round_runs):
+                    # later rounds: placeholders until this round is finished
+                    n_cells = math.prod(m.refine.points if len(set(axes[k])) > 1 else 1 for k in SWEPT)
+                    for later in range(rnd + 1, m.refine.rounds + 1):
+                        for _ in range(n_cells):
+                            for seed in m.seeds:
+                                all_runs.append(PlannedRun(None, name, m.kind, "sdo", seed, {}, "waiting", res, later,
+                                                           note=f"refine round {later}: after round {later - 1}"))
+                    break
+                best = select_best(_cell_table(store, all_runs))
+                if best is None:
+                    break  # every cell failed: the stage fails below
+                axes = {k: refine_axis(axes[k], best[k], m.refine.points, m.refine.shrink) for k in SWEPT}
+            sp.runs = all_runs
+            if all_runs and all(r.status in FINISHED for r in all_runs) and all(r.key for r in all_runs):
+                sp.candidates = _cell_table(store, all_runs)
+                sp.ready_to_lock = select_best(sp.candidates) is not None
+        elif m.kind in ("diagnostic", "formal"):
+            for cond in m.conditions:
+                for seed in m.seeds:
+                    cfg = json.loads(json.dumps(base_cfg))
+                    if lock is not None:
+                        cfg["sdo"].update({k: lock["locked"][k] for k in SWEPT})
+                    cfg["sdo"]["ungated"] = cond == "ungated"
+                    sp.runs.append(mk(cond, {}, seed, cfg))
+        else:
+            sp.runs.append(mk("", {}, m.seed, base_cfg))
+        sts = {r.status for r in sp.runs}
+        if sts <= {"done"} and sp.kind != "validation":
+            sp.status = "done"
+        elif "failed" in sts or "blocked" in sts or (sp.kind == "validation" and sts <= set(FINISHED) and not sp.ready_to_lock):
+            sp.status = "failed" if sts <= {"done", "failed", "blocked"} else "partial"
+        elif sts & {"partial", "done"}:
+            sp.status = "partial"
+        elif sts <= {"waiting", "blocked"}:
+            sp.status = "waiting"
+        else:
+            sp.status = "todo"
+        stages[name] = sp
+    return Plan(study, store, cv, stages)
+
+
+def write_lock(sp: StagePlan, study: Study) -> dict:
+    """Write a finished validation stage's lock file (atomically): the selected values + the table."""
+    from .store import atomic_write_json, now
+
+    assert sp.candidates is not None
+    best = select_best(sp.candidates)
+    if best is None:
+        raise ValueError(f"validation stage '{sp.name}': no cell finished without failures")
+    lock = {
+        "study": study.name, "stage": sp.name, "selection": sp.spec.model.selection,
+        "locked": {k: best[k] for k in SWEPT},
+        "best": {"mean_eval_return": best["mean_eval_return"], "std_eval_return": best["std_eval_return"],
+                 "n": best["n"], "round": best["round"]},
+        "candidates": sp.candidates, "created": now(),
+    }
+    atomic_write_json(sp.lock_path, lock)
+    sp.lock = lock
+    return lock

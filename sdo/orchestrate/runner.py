@@ -1,0 +1,238 @@
+"""The driver: plan, execute what is not done (topologically, replanning after every task), lock
+validation stages, sync MLflow, report. Exit codes: 0 all done, 1 some run failed, 2 refused input,
+130 interrupted (Ctrl-C: state left resumable)."""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+from .executors import ExecutorError, InProcessExecutor, RayExecutor, _payload
+from .plan import Plan, make_plan, write_lock
+from .registry import RegistryError, get_stage, stage_modules
+from .spec import SpecError, Study, load_study
+from .store import RunStore
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+class EngineError(Exception):
+    """Refused before anything was written (exit 2)."""
+
+
+@dataclass
+class StudyResult:
+    plan: Plan
+    exit_code: int
+    interrupted: bool = False
+    failed: list[str] = field(default_factory=list)
+    tracking_uri: str | None = None
+
+
+def ray_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
+
+
+def _check_registry(plan: Plan, modules: list[str]) -> None:
+    for sp in plan.stages.values():
+        if any(r.status not in ("done", "frozen") for r in sp.runs) or (sp.kind == "validation" and sp.lock is None):
+            get_stage(sp.kind, modules)
+
+
+def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str, ...] = (), store: str | os.PathLike = "runs",
+              executor: str = "auto", ray_address: str | None = None, ray_init: dict | None = None,
+              tracking_uri: str | None = "sqlite:///mlflow.db", only: str | None = None,
+              stages_modules: list[str] | tuple[str, ...] = (), retry_failed: bool = False,
+              stream: TextIO | None = None, handle_sigint: bool = False, sync_every: float = 10.0) -> StudyResult:
+    """Run a study to completion (or until Ctrl-C). ``tracking_uri=None`` skips MLflow.
+
+    Raises SpecError / RegistryError / ExecutorError before anything is written."""
+    from .progress import make_reporter, print_summary
+
+    stream = stream or sys.stdout
+    study = load_study(spec_path, overrides)
+    st = RunStore(store)
+    plan = make_plan(study, st, only=only)
+    if only and only not in study.stages:
+        raise SpecError(spec_path, "--only", f"unknown stage '{only}'")
+    modules = stage_modules(stages_modules)
+    _check_registry(plan, modules)
+    if executor == "auto":
+        executor = "ray" if (ray_address or ray_available()) else "inprocess"
+    if executor == "ray":
+        ex = RayExecutor(modules, address=ray_address, init_kwargs=ray_init)
+    elif executor == "inprocess":
+        ex = InProcessExecutor(modules)
+    else:
+        raise EngineError(f"--executor: unknown executor '{executor}' (inprocess or ray)")
+
+    tracker = None
+    if tracking_uri:
+        from .tracking import Tracker
+
+        tracker = Tracker(tracking_uri, plan).start()  # DB + experiment exist before any worker starts
+    try:
+        ex.start()
+        if isinstance(ex, RayExecutor):
+            need = [{"stage": sp.name, **sp.spec.model.resources.model_dump()} for sp in plan.stages.values()
+                    if any(r.status not in ("done", "frozen") for r in sp.runs)]
+            ex.check_resources(need)
+    except ExecutorError:
+        ex.shutdown()
+        raise
+    st.root.mkdir(parents=True, exist_ok=True)
+    st.clear_stop()
+    if retry_failed:
+        for r in plan.runs:
+            if r.status == "failed":
+                st.run(r.key).set_status("partial", reason="retry requested")
+
+    stop = threading.Event()
+    old_handler = None
+
+    def on_sigint(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        st.request_stop()
+        ex_stop = getattr(ex, "request_stop", None)
+        if ex_stop:
+            ex_stop()
+        reporter.message("Ctrl-C: stopping after a checkpoint (press again to abort at once)")
+
+    reporter = make_reporter(stream)
+    if handle_sigint and threading.current_thread() is threading.main_thread():
+        old_handler = signal.signal(signal.SIGINT, on_sigint)
+
+    attempted: dict[str, int] = {}
+    last_sync = [time.monotonic()]
+    by_key: dict = {}
+
+    def sync(keys) -> None:
+        if tracker is None:
+            return
+        for k in keys:
+            if k in by_key:
+                tracker.sync_run(by_key[k])
+
+    def on_progress(ctx, done, total, info):
+        r = by_key.get(ctx.key)
+        if r is not None:
+            reporter.run_progress(r, done, total, info)
+        if tracker is not None and time.monotonic() - last_sync[0] > sync_every:
+            last_sync[0] = time.monotonic()
+            sync([ctx.key])
+
+    def replan() -> Plan:
+        nonlocal plan
+        while True:
+            plan = make_plan(study, st, only=only)
+            locked = False
+            for sp in plan.stages.values():
+                if sp.ready_to_lock and sp.lock is None:
+                    lock = write_lock(sp, study)
+                    reporter.message(f"[{sp.name}] locked {lock['locked']} -> {sp.lock_path}")
+                    locked = True
+            if not locked:
+                break
+        by_key.update({r.key: r for r in plan.runs if r.key})
+        reporter.stages(plan)
+        return plan
+
+    reporter.begin(plan)
+    if tracker is not None:
+        tracker.sync_plan(plan)  # catch up on anything produced elsewhere (e.g. a GPU machine)
+    try:
+        if isinstance(ex, InProcessExecutor):
+            while not stop.is_set():
+                replan()
+                tasks = [t for t in plan.tasks() if all(attempted.get(r.key, 0) < 2 for r in t)]
+                if not tasks:
+                    break
+                task = tasks[0]
+                for r in task:
+                    attempted[r.key] = attempted.get(r.key, 0) + 1
+                    reporter.run_started(r)
+                sync([r.key for r in task])
+                outcomes = ex.run(st, [_payload(r, study.name, st) for r in task], on_progress=on_progress,
+                                  on_start=lambda keys: sync(keys))
+                for o in outcomes:
+                    reporter.run_finished(by_key[o["key"]], o["status"], o["reason"])
+                sync([o["key"] for o in outcomes])
+                if any(o["status"] == "partial" for o in outcomes):
+                    stop.set()
+        else:
+            inflight: set[str] = set()
+            stop_since = None
+            while True:
+                replan()
+                if not stop.is_set():
+                    for task in plan.tasks():
+                        if any(r.key in inflight or attempted.get(r.key, 0) >= 2 for r in task):
+                            continue
+                        for r in task:
+                            attempted[r.key] = attempted.get(r.key, 0) + 1
+                            inflight.add(r.key)
+                            reporter.run_started(r)
+                        ex.submit(st, [_payload(r, study.name, st) for r in task])
+                elif stop_since is None:
+                    stop_since = time.monotonic()
+                if not ex.inflight:
+                    break
+                for keys, out in ex.wait(timeout=1.0):
+                    inflight -= set(keys)
+                    if isinstance(out, BaseException):
+                        for k in keys:
+                            rd = st.run(k)
+                            if rd.state() != "done":
+                                rd.set_status("failed", reason=f"task lost: {type(out).__name__}: {out}")
+                            reporter.run_finished(by_key[k], rd.state(), rd.status().get("reason"))
+                    else:
+                        for o in out:
+                            reporter.run_finished(by_key[o["key"]], o["status"], o["reason"])
+                    sync(keys)
+                for k in inflight:
+                    p = st.run(k).progress()
+                    if p and k in by_key:
+                        reporter.run_progress(by_key[k], p["done"], p["total"], p.get("info", {}))
+                if tracker is not None and time.monotonic() - last_sync[0] > sync_every:
+                    last_sync[0] = time.monotonic()
+                    sync(inflight)
+                if stop_since is not None and time.monotonic() - stop_since > 120:
+                    ex.cancel_all()
+    finally:
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+        reporter.close()
+        ex.shutdown()
+        st.clear_stop()
+    plan = make_plan(study, st, only=only)
+    if tracker is not None:
+        tracker.sync_plan(plan)
+    print_summary(plan, stream)
+    failed = [r.key for r in plan.runs if r.status in ("failed", "blocked") and r.key]
+    stuck = [sp.name for sp in plan.stages.values() if sp.status not in ("done", "frozen")]
+    interrupted = stop.is_set()
+    stream.write(f"results: {st.root}\n")
+    if tracking_uri:
+        stream.write(f"MLflow: experiment '{study.name}' at {tracking_uri}; open it with "
+                     f"`mlflow ui --backend-store-uri {tracking_uri}`\n")
+    code = EXIT_INTERRUPTED if interrupted else (EXIT_FAILED if failed or stuck else EXIT_OK)
+    return StudyResult(plan, code, interrupted, failed, tracking_uri)
+
+
+def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite:///mlflow.db", only=None) -> int:
+    """Re-sync the whole store into MLflow (e.g. after the server was down, or for run dirs made on a
+    machine without MLflow). Returns the number of runs synced."""
+    from .tracking import Tracker
+
+    study = load_study(spec_path, overrides)
+    plan = make_plan(study, RunStore(store), only=only)
+    return Tracker(tracking_uri, plan).start().sync_plan(plan)

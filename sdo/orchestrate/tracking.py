@@ -1,0 +1,242 @@
+"""MLflow tracking: the driver is the only writer; it syncs the run store into MLflow.
+
+One experiment per study; a parent run per stage (tag ``sdo.stage``, ``sdo.role=stage``) and a
+child run per run (``mlflow.parentRunId``), tagged ``sdo.stage, sdo.kind, sdo.condition, sdo.seed,
+sdo.run_key, sdo.git_sha, sdo.spec_hash, sdo.code_version``. Params: the flattened resolved config
+plus the swept values. Metrics (with steps) from ``metrics.jsonl`` with ``log_batch``. Artifacts:
+the resolved spec (stage parent run), results.json, config.json and the artifacts a stage marked
+``log=True``.
+
+Sync is idempotent: the MLflow run id lives in the run dir (``mlflow.json``, keyed by tracking URI),
+a run is looked up by its ``sdo.run_key`` tag before one is created (so a crash between create and
+store-write leaves no duplicate), and per-metric synced-up-to steps are kept; before a batch is sent
+the record is marked ``pending``, and a pending record is reconciled against MLflow's metric history
+on the next sync. ``mlflow`` is imported only when a Tracker starts.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from .plan import Plan, PlannedRun, StagePlan, git_sha
+from .store import RunStore, atomic_write_json, read_json
+
+DEFAULT_URI = "sqlite:///mlflow.db"
+_MAX_PARAM = 6000
+
+
+def flatten(d: Any, prefix: str = "") -> dict[str, str]:
+    out: dict[str, str] = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(flatten(v, f"{prefix}{k}."))
+        return out
+    v = d if isinstance(d, str) else json.dumps(d)
+    out[prefix[:-1]] = v if len(v) <= _MAX_PARAM else v[: _MAX_PARAM - 3] + "..."
+    return out
+
+
+class Tracker:
+    def __init__(self, uri: str, plan: Plan):
+        self.uri = uri
+        self.plan = plan
+        self.store: RunStore = plan.store
+        self.client = None
+        self.exp_id: str | None = None
+        self._parents: dict[str, str] = {}
+        self._reconciled: set[str] = set()
+
+    # -- setup (before any worker starts: sqlite schema creation must not race)
+    def start(self) -> "Tracker":
+        import logging
+
+        logging.getLogger("mlflow").setLevel(logging.WARNING)
+        logging.getLogger("alembic").setLevel(logging.WARNING)
+        from mlflow.tracking import MlflowClient
+
+        self.client = MlflowClient(tracking_uri=self.uri)
+        exp = self.client.get_experiment_by_name(self.plan.study.name)
+        if exp is None:
+            try:
+                self.exp_id = self.client.create_experiment(self.plan.study.name)
+            except Exception:  # noqa: BLE001 - created meanwhile by someone else
+                exp = self.client.get_experiment_by_name(self.plan.study.name)
+                if exp is None:
+                    raise
+                self.exp_id = exp.experiment_id
+        else:
+            if exp.lifecycle_stage == "deleted":
+                self.client.restore_experiment(exp.experiment_id)
+            self.exp_id = exp.experiment_id
+        return self
+
+    def _common_tags(self) -> dict[str, str]:
+        return {
+            "sdo.study": self.plan.study.name, "sdo.spec_hash": self.plan.study.spec_hash(),
+            "sdo.code_version": self.plan.code_version[:16], "sdo.git_sha": git_sha() or "unknown",
+        }
+
+    def _search(self, tag: str, value: str) -> list:
+        return self.client.search_runs([self.exp_id], filter_string=f"tags.`{tag}` = '{value}'", max_results=10)
+
+    def parent(self, sp: StagePlan) -> str:
+        if sp.name in self._parents:
+            return self._parents[sp.name]
+        found = self._search("sdo.stage_run", sp.name)
+        if found:
+            run_id = found[0].info.run_id
+        else:
+            run = self.client.create_run(self.exp_id, run_name=sp.name, tags={
+                **self._common_tags(), "sdo.stage": sp.name, "sdo.kind": sp.kind, "sdo.role": "stage",
+                "sdo.stage_run": sp.name})
+            run_id = run.info.run_id
+        tags = self.client.get_run(run_id).data.tags
+        spec_hash = self.plan.study.spec_hash()
+        if tags.get("sdo.spec_logged") != spec_hash:
+            import tempfile
+
+            with tempfile.TemporaryDirectory() as d:
+                p = Path(d) / "resolved_spec.json"
+                p.write_text(json.dumps(self.plan.study.resolved(), indent=1))
+                self.client.log_artifact(run_id, str(p))
+            self.client.set_tag(run_id, "sdo.spec_hash", spec_hash)
+            self.client.set_tag(run_id, "sdo.spec_logged", spec_hash)
+        self._parents[sp.name] = run_id
+        return run_id
+
+    def finish_parent(self, sp: StagePlan) -> None:
+        run_id = self.parent(sp)
+        if sp.lock is not None:
+            from mlflow.entities import RunTag
+
+            self.client.log_batch(run_id, tags=[RunTag(f"sdo.locked.{k}", str(v)) for k, v in sp.lock["locked"].items()])
+        status = {"done": "FINISHED", "frozen": "FINISHED", "failed": "FAILED"}.get(sp.status)
+        if status:
+            self.client.set_terminated(run_id, status)
+
+    # -- one run
+    def _meta_path(self, key: str) -> Path:
+        return self.store.run(key).path / "mlflow.json"
+
+    def _meta(self, key: str) -> dict:
+        return (read_json(self._meta_path(key), {}) or {}).get(self.uri, {})
+
+    def _save_meta(self, key: str, m: dict) -> None:
+        allm = read_json(self._meta_path(key), {}) or {}
+        allm[self.uri] = m
+        atomic_write_json(self._meta_path(key), allm)
+
+    def run_id(self, key: str) -> str | None:
+        return self._meta(key).get("run_id")
+
+    def sync_run(self, r: PlannedRun) -> str | None:
+        from mlflow.entities import Metric, Param, RunStatus, RunTag
+
+        rd = self.store.run(r.key)
+        if not rd.exists():
+            return None
+        m = self._meta(r.key)
+        if not m.get("run_id"):
+            found = self._search("sdo.run_key", r.key)
+            if found:
+                m = {"run_id": found[0].info.run_id, "synced": {}, "pending": True}
+            else:
+                parent = self.parent(self.plan.stages[r.stage])
+                tags = {**self._common_tags(), "sdo.stage": r.stage, "sdo.kind": r.kind, "sdo.condition": r.condition,
+                        "sdo.seed": str(r.seed), "sdo.run_key": r.key, "sdo.role": "run", "mlflow.parentRunId": parent}
+                if r.round is not None:
+                    tags["sdo.round"] = str(r.round)
+                name = "/".join(x for x in (r.stage, r.condition, f"s{r.seed}", r.key[:8]) if x)
+                run = self.client.create_run(self.exp_id, run_name=name, tags=tags)
+                m = {"run_id": run.info.run_id, "synced": {}, "pending": False}
+            self._save_meta(r.key, m)
+        run_id = m["run_id"]
+        if m.get("pending") and r.key not in self._reconciled:
+            synced = {}
+            for k in {k for rec in rd.read_metrics() for k in rec if k != "step"}:
+                hist = self.client.get_metric_history(run_id, k)
+                if hist:
+                    synced[k] = max(h.step for h in hist)
+            m["synced"], m["pending"] = synced, False
+            self._save_meta(r.key, m)
+        self._reconciled.add(r.key)
+        if not m.get("params"):
+            cfg = rd.config() or {}
+            params = flatten(cfg.get("config", r.config))
+            params.update({f"sweep.{k}": json.dumps(v) for k, v in (cfg.get("params") or r.params).items()})
+            params.update({"seed": str(r.seed), "condition": r.condition, "kind": r.kind})
+            items = [Param(k, v) for k, v in sorted(params.items())]
+            for i in range(0, len(items), 100):
+                self.client.log_batch(run_id, params=items[i:i + 100])
+            m["params"] = True
+            self._save_meta(r.key, m)
+        # metrics: only what is past the synced step of each metric
+        synced = dict(m.get("synced", {}))
+        ts = int(time.time() * 1000)
+        batch: list[Metric] = []
+        for rec in rd.read_metrics():
+            step = int(rec["step"])
+            for k, v in rec.items():
+                if k != "step" and step > synced.get(k, -1):
+                    batch.append(Metric(k, float(v), ts, step))
+        if batch:
+            m["pending"] = True
+            self._save_meta(r.key, m)
+            for i in range(0, len(batch), 1000):
+                self.client.log_batch(run_id, metrics=batch[i:i + 1000])
+            for mt in batch:
+                synced[mt.key] = max(synced.get(mt.key, -1), mt.step)
+            m["synced"], m["pending"] = synced, False
+            self._save_meta(r.key, m)
+        # end state
+        st = rd.status()
+        state = st.get("status")
+        if state != m.get("state") or state == "running":
+            if state == "done":
+                logged = set(m.get("artifacts", []))
+                files = [rd.path / "results.json", rd.path / "config.json"]
+                files += [rd.artifacts_dir / n for n, a in rd.artifacts().items() if a.get("log")]
+                for f in files:
+                    if f.name not in logged and f.is_file():
+                        self.client.log_artifact(run_id, str(f))
+                        logged.add(f.name)
+                m["artifacts"] = sorted(logged)
+                res = rd.results() or {}
+                scalars = [Metric(f"result.{k}", float(v), ts, 0) for k, v in res.items()
+                           if isinstance(v, (int, float)) and not isinstance(v, bool)]
+                if scalars and "result" not in m:
+                    self.client.log_batch(run_id, metrics=scalars)
+                    m["result"] = True
+                self.client.log_batch(run_id, tags=[RunTag("sdo.status", "done"),
+                                                    RunTag("sdo.attempts", str(st.get("attempts", 1)))])
+                self.client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED))
+            elif state == "failed":
+                self.client.log_batch(run_id, tags=[RunTag("sdo.status", "failed"),
+                                                    RunTag("sdo.failure_reason", str(st.get("reason", ""))[:5000])])
+                self.client.set_terminated(run_id, "FAILED")
+            elif state == "partial":
+                self.client.set_tag(run_id, "sdo.status", "partial")
+                self.client.set_terminated(run_id, "KILLED")
+            elif state == "running":
+                if m.get("state") != "running":
+                    self.client.update_run(run_id, status="RUNNING")
+                    self.client.set_tag(run_id, "sdo.status", "running")
+            m["state"] = state
+            self._save_meta(r.key, m)
+        return run_id
+
+    def sync_plan(self, plan: Plan) -> int:
+        """Sync every run of the plan that has a run dir; returns how many."""
+        self.plan = plan
+        n = 0
+        for sp in plan.stages.values():
+            for r in sp.runs:
+                if r.key and self.store.run(r.key).exists():
+                    self.sync_run(r)
+                    n += 1
+            if sp.status in ("done", "frozen", "failed") and any(
+                    r.key and self.store.run(r.key).exists() for r in sp.runs):
+                self.finish_parent(sp)
+        return n
