@@ -1,0 +1,421 @@
+"""Trajectory-conditioned humanoid imitation env on MJX, with a MuJoCo-Playground-like pure API.
+
+``env.reset(rng, params) -> State`` and ``env.step(state, action, sdo, params) -> State`` are pure and
+jit/vmap-able. ``params`` (:class:`EnvParams`) holds the reference and prior arrays as *traced* inputs,
+so one compiled program serves any references of the same shapes; ``env.params`` is the default.
+
+Design (paper Sec. 3.2, LocoMuJoCo 1.0 conventions; see stack-facts.md):
+
+- Physics: ``physics_dt`` (0.002 s) x ``substeps`` (5) = 100 Hz control; the MuJoCo model's solver
+  iterations / line-search iterations are set from ``EnvConfig`` before ``mjx.put_model``.
+- Reset (random reference-state initialisation): a uniformly drawn reference trajectory and a
+  uniformly drawn start frame ``t0 in [0, L - 1 - m)`` with ``m = min(reset_margin, L // 2)`` frames of
+  room, so an episode never starts at the reference's end; the simulated state is the reference's
+  ``qpos, qvel`` at ``t0`` *including its absolute root x,y* (the LocoMuJoCo root-x,y defect fix: the
+  simulation and the reference start at the same place, see ``sdo.control.mimic``).
+- Auto-reset: ``step`` resets every env that is done with a *fresh* random draw (a new key split from
+  the env's own key each step); the returned state of a done env is the new episode's first state,
+  while ``reward``, ``done`` and ``metrics`` describe the finished step. Brax's cached-first-state
+  auto-reset (which silently ends RSI after the first episode) cannot occur.
+- The reference advances one frame per control step. The episode ends (truncation) after
+  ``episode_steps`` steps or when the reference reaches its last frame (no wrapping: references
+  need not loop), and terminates when the root height leaves ``[min z_ref - tol, max z_ref + tol]``
+  (``height_tolerance``), when the root orientation is more than ``orientation_tolerance`` rad from
+  the reference's, or when the physics state is non-finite (``metrics['nan'] = 1``; reward 0).
+  PPO does not bootstrap through either kind of end (PureJaxRL convention).
+- Observation (float32): ``qpos[2:]`` (no root x,y), ``qvel``, the *next* reference frame's
+  ``qpos[2:]`` and ``qvel`` (the target the step is rewarded against), and the reference root x,y
+  minus the simulated root x,y at that frame (2 numbers). The last part is our addition: MimicReward
+  compares absolute root x,y, so without it part of the reward would be unobservable.
+- Action: ``nu`` numbers, clipped to [-1, 1], written to ``ctrl`` (the motors' gears scale them).
+- Reward (Eq. 6): ``r = r_mimic + r_SDO`` with the SDO bonus of Eq. 20 computed against the prior
+  entry at the reference frame the step lands on; ``c`` from Eq. 14 (``ungated`` -> c = 1, Eq. 22).
+  With ``beta == 0`` the reward is *selected* as ``r_mimic`` (bit-identical to the baseline).
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from sdo import reward as sdo_reward
+from sdo.config import EnvConfig, SDOConfig
+from sdo.control.mimic import MimicState, mimic_reward, site_velocity
+
+__all__ = [
+    "SDOParams",
+    "PriorArrays",
+    "ReferenceArrays",
+    "EnvParams",
+    "State",
+    "ImitationEnv",
+    "kinematic_reference",
+    "reference_from_trajectory",
+]
+
+
+class SDOParams(NamedTuple):
+    """SDO reward parameters as float32 leaves (vmappable). ``ungated`` is 0.0 or 1.0."""
+
+    beta: Any
+    lambda_ref: Any
+    tau_energy: Any
+    tau_distance: Any
+    ungated: Any
+
+    @classmethod
+    def from_config(cls, cfg: SDOConfig) -> "SDOParams":
+        f = np.float32
+        return cls(f(cfg.beta), f(cfg.lambda_ref), f(cfg.tau_energy), f(cfg.tau_distance), f(float(cfg.ungated)))
+
+    @classmethod
+    def baseline(cls) -> "SDOParams":
+        """beta = 0 (the other values are the formal ones and have no effect)."""
+        return cls.from_config(SDOConfig(beta=0.0))
+
+    @staticmethod
+    def stack(items: Sequence["SDOParams"]) -> "SDOParams":
+        return SDOParams(*[np.asarray([getattr(p, f) for p in items], np.float32) for f in SDOParams._fields])
+
+
+class PriorArrays(NamedTuple):
+    """One reference's trajectory-bound prior (docs/CONTRACTS.md, sdo.prior)."""
+
+    target_qpos: np.ndarray  # (T, nq)
+    target_qvel: np.ndarray  # (T, nv)
+    E_lat: np.ndarray  # (T,)
+    E_ref: np.ndarray  # (T,)
+    valid: np.ndarray  # (T,) bool
+    s_q: np.ndarray  # (nq,)
+    s_qd: np.ndarray  # (nv,)
+
+
+class ReferenceArrays(NamedTuple):
+    """One reference trajectory; site arrays cover ``layout.site_names`` in that order."""
+
+    qpos: np.ndarray  # (T, nq)
+    qvel: np.ndarray  # (T, nv)
+    site_xpos: np.ndarray  # (T, nsite, 3)
+    site_xmat: np.ndarray  # (T, nsite, 9) or (T, nsite, 3, 3)
+    site_cvel: np.ndarray  # (T, nsite, 6) [angular, linear] world frame
+
+
+class EnvParams(NamedTuple):
+    """Traced env inputs: R references padded to a common length T (``ref_len`` holds the true ones)."""
+
+    ref_qpos: jax.Array  # (R, T, nq)
+    ref_qvel: jax.Array  # (R, T, nv)
+    ref_site_xpos: jax.Array  # (R, T, S, 3)  S = the mimic sites, main site first
+    ref_site_xmat: jax.Array  # (R, T, S, 3, 3)
+    ref_site_cvel: jax.Array  # (R, T, S, 6)
+    ref_len: jax.Array  # (R,) int32
+    z_lo: jax.Array  # (R,) min root height of the reference
+    z_hi: jax.Array  # (R,) max root height of the reference
+    prior_qpos: jax.Array  # (R, T, nq)
+    prior_qvel: jax.Array  # (R, T, nv)
+    E_lat: jax.Array  # (R, T)
+    E_ref: jax.Array  # (R, T)
+    valid: jax.Array  # (R, T) bool
+    s_q: jax.Array  # (nq,)
+    s_qd: jax.Array  # (nv,)
+
+
+@struct.dataclass
+class State:
+    data: mjx.Data
+    obs: jax.Array
+    reward: jax.Array
+    done: jax.Array  # float32 0/1
+    metrics: dict
+    info: dict  # traj, t (reference frame), step, rng, running episode sums
+
+
+METRIC_KEYS = (
+    "mimic", "sdo_bonus", "c", "a", "nan", "terminated", "truncated",
+    "ep_mimic_return", "ep_sdo_return", "ep_length",
+)
+
+
+def _err(msg: str) -> ValueError:
+    return ValueError(f"sdo/control/env.py: {msg}")
+
+
+def kinematic_reference(mj_model: mujoco.MjModel, qpos: np.ndarray, dt: float,
+                        site_names: Sequence[str]) -> ReferenceArrays:
+    """Reference arrays of a kinematic qpos trajectory: qvel by finite differences
+    (``mj_differentiatePos``, forward; the last frame repeats the previous velocity) and sites by
+    MuJoCo forward kinematics, site velocities from ``mj_objectVelocity`` (world frame)."""
+    qpos = np.asarray(qpos, dtype=np.float64)
+    T = qpos.shape[0]
+    if qpos.ndim != 2 or qpos.shape[1] != mj_model.nq:
+        raise _err(f"kinematic_reference: qpos shape {qpos.shape} does not match nq={mj_model.nq}")
+    qvel = np.zeros((T, mj_model.nv))
+    for i in range(T - 1):
+        mujoco.mj_differentiatePos(mj_model, qvel[i], dt, qpos[i], qpos[i + 1])
+    if T > 1:
+        qvel[-1] = qvel[-2]
+    ids = []
+    for s in site_names:
+        sid = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, s)
+        if sid < 0:
+            raise _err(f"kinematic_reference: site {s!r} not in the model")
+        ids.append(sid)
+    d = mujoco.MjData(mj_model)
+    S = len(ids)
+    sx, sm, sc = np.zeros((T, S, 3)), np.zeros((T, S, 9)), np.zeros((T, S, 6))
+    res = np.zeros(6)
+    for i in range(T):
+        d.qpos[:] = qpos[i]
+        d.qvel[:] = qvel[i]
+        mujoco.mj_kinematics(mj_model, d)
+        mujoco.mj_comPos(mj_model, d)
+        mujoco.mj_comVel(mj_model, d)
+        for j, sid in enumerate(ids):
+            sx[i, j] = d.site_xpos[sid]
+            sm[i, j] = d.site_xmat[sid]
+            mujoco.mj_objectVelocity(mj_model, d, mujoco.mjtObj.mjOBJ_SITE, sid, res, 0)
+            sc[i, j] = res
+    return ReferenceArrays(qpos, qvel, sx, sm, sc)
+
+
+def reference_from_trajectory(traj: Any) -> ReferenceArrays:
+    """A ``sdo.data.dataset.Trajectory`` (or anything with those fields) as :class:`ReferenceArrays`."""
+    return ReferenceArrays(traj.qpos, traj.qvel, traj.site_xpos, traj.site_xmat, traj.site_cvel)
+
+
+def _quat_angle(u, v):
+    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-6)
+    v = v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
+    return 2.0 * jnp.arccos(jnp.clip(jnp.abs(jnp.sum(u * v, axis=-1)), 0.0, 1.0))
+
+
+class ImitationEnv:
+    """See the module docstring. ``layout`` needs ``nq, nv, quat_blocks, pos_idx, site_names, main_site``."""
+
+    def __init__(self, cfg: EnvConfig, model_xml: str, layout: Any,
+                 references: Sequence[ReferenceArrays | Any],
+                 priors: Sequence[PriorArrays] | PriorArrays | None = None, *,
+                 reset_margin: int = 50, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)):
+        self.cfg = cfg
+        self.layout = layout
+        self.reset_margin = int(reset_margin)
+        self.distance_weights = tuple(float(w) for w in distance_weights)
+        mj = mujoco.MjModel.from_xml_string(model_xml)
+        mj.opt.timestep = cfg.physics_dt
+        mj.opt.iterations = cfg.solver_iterations
+        mj.opt.ls_iterations = cfg.ls_iterations
+        if (mj.nq, mj.nv) != (layout.nq, layout.nv):
+            raise _err(f"model has nq={mj.nq}, nv={mj.nv} but layout says nq={layout.nq}, nv={layout.nv}")
+        if mj.nu == 0:
+            raise _err("model has no actuators (action size 0)")
+        self.mj_model = mj
+        self.model = mjx.put_model(mj)
+        self._data0 = mjx.make_data(self.model)
+        self.pos_idx = np.asarray(layout.pos_idx, dtype=np.int64)
+        self.quat_idx = np.asarray(layout.quat_blocks, dtype=np.int64).reshape(-1, 4)
+        if self.quat_idx.shape[0] == 0 or not np.array_equal(self.quat_idx[0], [3, 4, 5, 6]):
+            raise _err(f"layout.quat_blocks {self.quat_idx.tolist()} must start with the root quaternion [3,4,5,6]")
+        main = layout.main_site
+        names = [main] + [s for s in cfg.mimic.sites if s != main]
+        layout_sites = list(layout.site_names)
+        self.site_names = tuple(names)
+        self._ref_site_idx = []
+        sim_ids = []
+        for s in names:
+            if s not in layout_sites:
+                raise _err(f"EnvConfig.mimic.sites: site {s!r} not in layout.site_names {layout_sites}")
+            self._ref_site_idx.append(layout_sites.index(s))
+            sid = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_SITE, s)
+            if sid < 0:
+                raise _err(f"EnvConfig.mimic.sites: site {s!r} not in the MJCF model")
+            sim_ids.append(sid)
+        self._site_ids = np.asarray(sim_ids)
+        self._site_root = np.asarray(mj.body_rootid[mj.site_bodyid[self._site_ids]])
+        self._site_body = np.asarray(mj.site_bodyid[self._site_ids])
+        self.action_size = int(mj.nu)
+        self.params = self.make_params(references, priors)
+        self.observation_size = int(2 * (mj.nq - 2) + 2 * mj.nv + 2)
+
+    # ------------------------------------------------------------------------------------ params
+    def make_params(self, references: Sequence[Any], priors: Sequence[PriorArrays] | PriorArrays | None = None) -> EnvParams:
+        """Pad references (and their priors, aligned by index) to one length; validate shapes."""
+        refs = [r if isinstance(r, ReferenceArrays) else reference_from_trajectory(r) for r in references]
+        if not refs:
+            raise _err("references: need at least one reference trajectory")
+        nq, nv = self.layout.nq, self.layout.nv
+        nsite = len(self.layout.site_names)
+        if isinstance(priors, PriorArrays):
+            priors = [priors]
+        if priors is not None and len(priors) != len(refs):
+            raise _err(f"priors: {len(priors)} priors for {len(refs)} references")
+        T = max(r.qpos.shape[0] for r in refs)
+        R = len(refs)
+        S = len(self.site_names)
+        f32 = np.float32
+        out = dict(
+            ref_qpos=np.zeros((R, T, nq), f32), ref_qvel=np.zeros((R, T, nv), f32),
+            ref_site_xpos=np.zeros((R, T, S, 3), f32), ref_site_xmat=np.zeros((R, T, S, 3, 3), f32),
+            ref_site_cvel=np.zeros((R, T, S, 6), f32), ref_len=np.zeros((R,), np.int32),
+            z_lo=np.zeros((R,), f32), z_hi=np.zeros((R,), f32),
+            prior_qpos=np.zeros((R, T, nq), f32), prior_qvel=np.zeros((R, T, nv), f32),
+            E_lat=np.zeros((R, T), f32), E_ref=np.zeros((R, T), f32), valid=np.zeros((R, T), bool),
+            s_q=np.ones((nq,), f32), s_qd=np.ones((nv,), f32),
+        )
+        for i, r in enumerate(refs):
+            L = r.qpos.shape[0]
+            if L < 3:
+                raise _err(f"references[{i}]: {L} frames, need at least 3")
+            shapes = {"qpos": (L, nq), "qvel": (L, nv), "site_xpos": (L, nsite, 3), "site_cvel": (L, nsite, 6)}
+            for k, shp in shapes.items():
+                if tuple(np.shape(getattr(r, k))) != shp:
+                    raise _err(f"references[{i}].{k}: shape {np.shape(getattr(r, k))}, expected {shp}")
+            xm = np.asarray(r.site_xmat).reshape(L, nsite, 3, 3)
+            if not all(np.all(np.isfinite(np.asarray(getattr(r, k)))) for k in ReferenceArrays._fields):
+                raise _err(f"references[{i}]: non-finite values")
+            si = self._ref_site_idx
+            out["ref_qpos"][i, :L] = r.qpos
+            out["ref_qpos"][i, L:] = r.qpos[-1]
+            out["ref_qvel"][i, :L] = r.qvel
+            out["ref_site_xpos"][i, :L] = np.asarray(r.site_xpos)[:, si]
+            out["ref_site_xmat"][i, :L] = xm[:, si]
+            out["ref_site_xmat"][i, L:] = np.eye(3)
+            out["ref_site_cvel"][i, :L] = np.asarray(r.site_cvel)[:, si]
+            out["ref_len"][i] = L
+            out["z_lo"][i] = np.min(r.qpos[:, 2])
+            out["z_hi"][i] = np.max(r.qpos[:, 2])
+            if priors is not None:
+                p = priors[i]
+                pshapes = {"target_qpos": (L, nq), "target_qvel": (L, nv), "E_lat": (L,), "E_ref": (L,),
+                           "valid": (L,), "s_q": (nq,), "s_qd": (nv,)}
+                for k, shp in pshapes.items():
+                    if tuple(np.shape(getattr(p, k))) != shp:
+                        raise _err(f"priors[{i}].{k}: shape {np.shape(getattr(p, k))}, expected {shp}")
+                valid = np.asarray(p.valid, bool)
+                for k in ("target_qpos", "target_qvel", "E_lat", "E_ref"):
+                    v = np.asarray(getattr(p, k))
+                    if not np.all(np.isfinite(v[valid])):
+                        raise _err(f"priors[{i}].{k}: non-finite values at valid entries")
+                if np.any(np.asarray(p.s_q)[self.pos_idx] < 0) or np.any(np.asarray(p.s_qd) < 0):
+                    raise _err(f"priors[{i}]: negative scale in s_q/s_qd")
+                out["prior_qpos"][i, :L] = np.where(valid[:, None], p.target_qpos, 0.0)
+                out["prior_qpos"][i, :L, 3] = np.where(valid, p.target_qpos[:, 3], 1.0)
+                out["prior_qvel"][i, :L] = np.where(valid[:, None], p.target_qvel, 0.0)
+                out["E_lat"][i, :L] = np.where(valid, p.E_lat, 0.0)
+                out["E_ref"][i, :L] = np.where(valid, p.E_ref, 0.0)
+                out["valid"][i, :L] = valid
+                if i == 0:
+                    out["s_q"][:] = p.s_q
+                    out["s_qd"][:] = p.s_qd
+                elif not (np.allclose(p.s_q, priors[0].s_q) and np.allclose(p.s_qd, priors[0].s_qd)):
+                    raise _err(f"priors[{i}]: s_q/s_qd differ from priors[0] (one expert scale per study)")
+        return EnvParams(**{k: jnp.asarray(v) for k, v in out.items()})
+
+    # ------------------------------------------------------------------------------------ helpers
+    def _obs(self, qpos, qvel, p: EnvParams, traj, t):
+        tn = jnp.minimum(t + 1, p.ref_len[traj] - 1)
+        rq = p.ref_qpos[traj, tn]
+        rv = p.ref_qvel[traj, tn]
+        obs = jnp.concatenate([qpos[2:], qvel, rq[2:], rv, rq[:2] - qpos[:2]])
+        return obs.astype(jnp.float32)
+
+    def _ref_state(self, p: EnvParams, traj, t) -> MimicState:
+        return MimicState(p.ref_qpos[traj, t], p.ref_qvel[traj, t], p.ref_site_xpos[traj, t],
+                          p.ref_site_xmat[traj, t], p.ref_site_cvel[traj, t])
+
+    def sim_state(self, data: mjx.Data) -> MimicState:
+        """MimicReward's view of an MJX state (needs kinematics + com_pos + com_vel done)."""
+        sx = data.site_xpos[self._site_ids]
+        sm = data.site_xmat[self._site_ids].reshape(-1, 3, 3)
+        cv = site_velocity(sx, data.cvel[self._site_body], data.subtree_com[self._site_root])
+        return MimicState(data.qpos, data.qvel, sx, sm, cv)
+
+    def refresh(self, data: mjx.Data) -> mjx.Data:
+        """Positions-and-velocities kinematics of ``data.qpos, data.qvel`` (what ``mj_step`` leaves stale)."""
+        data = mjx.kinematics(self.model, data)
+        data = mjx.com_pos(self.model, data)
+        return mjx.com_vel(self.model, data)
+
+    # ------------------------------------------------------------------------------------ API
+    def reset(self, rng: jax.Array, params: EnvParams | None = None) -> State:
+        p = self.params if params is None else params
+        rng, k_traj, k_t = jax.random.split(rng, 3)
+        R = p.ref_len.shape[0]
+        traj = jax.random.randint(k_traj, (), 0, R)
+        L = p.ref_len[traj]
+        room = jnp.minimum(self.reset_margin, L // 2)
+        t = jax.random.randint(k_t, (), 0, jnp.maximum(L - 1 - room, 1))
+        qpos = p.ref_qpos[traj, t]
+        qvel = p.ref_qvel[traj, t]
+        data = self._data0.replace(qpos=qpos, qvel=qvel)
+        obs = self._obs(qpos, qvel, p, traj, t)
+        z = jnp.float32(0.0)
+        info = dict(traj=traj, t=t, step=jnp.int32(0), rng=rng, ep_mimic=z, ep_sdo=z, ep_length=jnp.int32(0),
+                    start=t)
+        metrics = {k: z for k in METRIC_KEYS}
+        return State(data=data, obs=obs, reward=z, done=z, metrics=metrics, info=info)
+
+    def step(self, state: State, action: jax.Array, sdo: SDOParams, params: EnvParams | None = None) -> State:
+        p = self.params if params is None else params
+        cfg = self.cfg
+        a = jnp.clip(action, -1.0, 1.0)
+        data = state.data.replace(ctrl=a.astype(state.data.ctrl.dtype))
+
+        def substep(d, _):
+            return mjx.step(self.model, d), None
+
+        data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
+        data = self.refresh(data)
+        info = state.info
+        traj = info["traj"]
+        L = p.ref_len[traj]
+        t1 = jnp.minimum(info["t"] + 1, L - 1)
+        qpos, qvel = data.qpos, data.qvel
+        finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
+
+        sim = self.sim_state(data)
+        ref = self._ref_state(p, traj, t1)
+        r_mimic, _ = mimic_reward(cfg.mimic, sim, ref, self.pos_idx, self.quat_idx, action)
+        r_mimic = jnp.where(finite, r_mimic, 0.0)
+
+        # SDO bonus (Eqs. 14-20) against the prior entry at the reference frame the step lands on.
+        d_state = sdo_reward.state_distance(qpos, qvel, p.prior_qpos[traj, t1], p.prior_qvel[traj, t1],
+                                            p.s_q, p.s_qd, self.pos_idx, self.quat_idx, self.distance_weights)
+        c_gate = sdo_reward.reliability(p.E_lat[traj, t1], p.E_ref[traj, t1], sdo.lambda_ref, sdo.tau_energy)
+        c = jnp.where(sdo.ungated > 0, jnp.float32(1.0), c_gate)
+        valid = p.valid[traj, t1] & finite
+        bonus = sdo_reward.sdo_bonus(c, d_state, sdo.beta, sdo.tau_distance, valid)
+        agree = jnp.where(valid, sdo_reward.agreement(jnp.where(valid, d_state, 0.0), sdo.tau_distance), 0.0)
+        reward = jnp.where(sdo.beta > 0, r_mimic + bonus, r_mimic)  # Eq. 6; beta = 0 -> exactly r_mimic
+
+        z = qpos[2]
+        bad_h = (z < p.z_lo[traj] - cfg.height_tolerance) | (z > p.z_hi[traj] + cfg.height_tolerance)
+        bad_o = _quat_angle(qpos[3:7], ref.qpos[3:7]) > cfg.orientation_tolerance
+        terminated = bad_h | bad_o | ~finite
+        step1 = info["step"] + 1
+        truncated = (step1 >= cfg.episode_steps) | (t1 >= L - 1)
+        done = terminated | truncated
+
+        ep_mimic = info["ep_mimic"] + r_mimic
+        ep_sdo = info["ep_sdo"] + bonus
+        ep_len = info["ep_length"] + 1
+        f = jnp.float32
+        metrics = dict(
+            mimic=r_mimic, sdo_bonus=bonus, c=c.astype(f), a=agree.astype(f), nan=(~finite).astype(f),
+            terminated=terminated.astype(f), truncated=(truncated & ~terminated).astype(f),
+            ep_mimic_return=ep_mimic, ep_sdo_return=ep_sdo, ep_length=ep_len.astype(f),
+        )
+        rng, k_reset = jax.random.split(info["rng"])
+        cont_info = dict(traj=traj, t=t1, step=step1, rng=rng, ep_mimic=ep_mimic, ep_sdo=ep_sdo,
+                         ep_length=ep_len, start=info["start"])
+        cont = State(data=data, obs=self._obs(qpos, qvel, p, traj, t1), reward=reward, done=done.astype(f),
+                     metrics=metrics, info=cont_info)
+        fresh = self.reset(k_reset, p)
+        fresh_info = dict(fresh.info, rng=rng)
+        new = State(data=fresh.data, obs=fresh.obs, reward=reward, done=done.astype(f), metrics=metrics,
+                    info=fresh_info)
+        return jax.tree.map(lambda x, y: jnp.where(done, x, y), new, cont)
