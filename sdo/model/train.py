@@ -111,6 +111,16 @@ class PredictorBundle:
     def fingerprint(self) -> str:
         return config_fingerprint(self.cfg, self.state_dim)
 
+    @functools.cached_property
+    def params_sha256(self) -> str:
+        """sha256 of the parameter values (leaf paths, shapes and float32 bytes, in tree order)."""
+        h = hashlib.sha256()
+        for path, leaf in jax.tree_util.tree_flatten_with_path(self.params)[0]:
+            a = np.ascontiguousarray(np.asarray(leaf, np.float32))
+            h.update(f"{jax.tree_util.keystr(path)}|{a.shape}|".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
     def predict(self, H) -> dict:
         return predict(self.params, self.cfg, H)
 

@@ -1,0 +1,140 @@
+"""Energy-error analysis (Sec. 4.5, Sec. 5.1): does larger energy accompany larger prediction error?
+
+Composite error of a predicted state ``x_hat = [q_hat, qd_hat]`` against the truth ``x = [q, qd]``
+(physical units; s_q, s_qd the calibration's state scales, eps = 1e-6), mirroring Eqs. 15-17:
+
+    e_pos = mean_{i in pos_idx} ((q_i - q_hat_i) / (s_q,i + eps))^2       (non-quaternion qpos)
+    e_vel = mean_{i < nv}       ((qd_i - qd_hat_i) / (s_qd,i + eps))^2
+    e_rot = mean_{blocks j}     2 arccos(min(1, |<u_j, u_hat_j>|))        (both quaternions normalised)
+    e     = e_pos + e_vel + e_rot
+
+The error at horizon h (1-based, 1 <= h <= M) of a window compares refined future frame h-1
+(de-normalised with the predictor's statistics) with true future frame h-1, i.e. the state h steps
+after the last history frame.
+
+Per window the energies are E_lat (Eq. 11), E_ref (Eq. 13) and E_SDO = E_lat + lambda_ref E_ref
+(Eq. 4). For each (horizon, energy) the table gives Spearman's rho over the windows and a percentile
+bootstrap confidence interval: ``n_boot`` resamples of windows with replacement (the same resamples
+for every energy and horizon, drawn from ``numpy.random.default_rng(seed)``), interval
+[(1-level)/2, (1+level)/2] quantiles of the resampled rho.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+from scipy.stats import rankdata
+
+from sdo import energy
+from sdo.config import CalibrationConfig
+from sdo.model.train import PredictorBundle, predict_chunked
+from sdo.model.windows import clip_states, denormalise, make_windows
+from sdo.prior.calibrate import Calibration
+
+COLUMNS = ["horizon", "energy", "rho", "ci_low", "ci_high", "n"]
+
+
+def composite_error(pred, true, nq: int, quat_blocks, pos_idx, s_q, s_qd):
+    """Composite error (module docstring) of states (..., nq+nv); returns shape ``pred.shape[:-1]``."""
+    pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
+    if pred.shape != true.shape:
+        raise ValueError(f"composite_error: pred {pred.shape} and true {true.shape} differ")
+    pos_idx = np.asarray(pos_idx, int)
+    qb = np.asarray(quat_blocks, int).reshape(-1, 4)
+    s_q, s_qd = np.asarray(s_q, np.float64), np.asarray(s_qd, np.float64)
+    e_pos = np.mean(((true[..., pos_idx] - pred[..., pos_idx]) / (s_q[pos_idx] + energy.EPS)) ** 2, axis=-1) \
+        if len(pos_idx) else 0.0
+    e_vel = np.mean(((true[..., nq:] - pred[..., nq:]) / (s_qd + energy.EPS)) ** 2, axis=-1)
+    if len(qb):
+        u = true[..., qb]  # (..., blocks, 4)
+        v = pred[..., qb]
+        u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+        v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+        e_rot = np.mean(2.0 * np.arccos(np.clip(np.abs(np.sum(u * v, axis=-1)), 0.0, 1.0)), axis=-1)
+    else:
+        e_rot = 0.0
+    return e_pos + e_vel + e_rot
+
+
+def _spearman_rows(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Spearman rho of each row pair of x, y (R, n), average ranks for ties; NaN for a constant row."""
+    rx, ry = rankdata(x, axis=-1), rankdata(y, axis=-1)
+    rx = rx - rx.mean(axis=-1, keepdims=True)
+    ry = ry - ry.mean(axis=-1, keepdims=True)
+    den = np.sqrt(np.sum(rx * rx, axis=-1) * np.sum(ry * ry, axis=-1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, np.sum(rx * ry, axis=-1) / np.where(den > 0, den, 1.0), np.nan)
+
+
+def spearman_table(
+    energies: Mapping[str, np.ndarray], errors: Mapping[int, np.ndarray], n_boot: int = 1000, seed: int = 0,
+    level: float = 0.95, chunk: int = 100,
+) -> pd.DataFrame:
+    """Spearman rho of every energy against the error at every horizon, with bootstrap CIs.
+
+    ``energies``: name -> (n,) per-window energy; ``errors``: horizon -> (n,) per-window error.
+    Returns a DataFrame with columns ``horizon, energy, rho, ci_low, ci_high, n``.
+    """
+    ns = {len(np.asarray(v)) for v in list(energies.values()) + list(errors.values())}
+    if len(ns) != 1:
+        raise ValueError(f"spearman_table: energies and errors have different window counts {sorted(ns)}")
+    n = ns.pop()
+    if n < 3:
+        raise ValueError(f"spearman_table: need at least 3 windows, got {n}")
+    if n_boot < 1:
+        raise ValueError(f"spearman_table: n_boot must be >= 1, got {n_boot}")
+    idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
+    rows = []
+    for h in sorted(errors):
+        err = np.asarray(errors[h], np.float64)
+        for name, e in energies.items():
+            e = np.asarray(e, np.float64)
+            rho = float(_spearman_rows(e[None], err[None])[0])
+            boots = np.concatenate([_spearman_rows(e[idx[i:i + chunk]], err[idx[i:i + chunk]])
+                                    for i in range(0, n_boot, chunk)])
+            boots = boots[np.isfinite(boots)]
+            lo, hi = (np.quantile(boots, [(1 - level) / 2, (1 + level) / 2]) if len(boots) else (np.nan, np.nan))
+            rows.append({"horizon": int(h), "energy": name, "rho": rho, "ci_low": float(lo), "ci_high": float(hi),
+                         "n": int(n)})
+    return pd.DataFrame(rows, columns=COLUMNS)
+
+
+def window_energies_and_errors(
+    clips: Sequence[Any], layout: Any, bundle: PredictorBundle, calib: Calibration, lambda_ref: float,
+    horizons: Sequence[int],
+) -> tuple[dict[str, np.ndarray], dict[int, np.ndarray]]:
+    """Per-window energies (E_SDO, E_lat, E_ref) and composite errors per horizon, over all windows of ``clips``."""
+    c = bundle.cfg
+    bad = [h for h in horizons if not 1 <= h <= c.n_fut]
+    if bad:
+        raise ValueError(f"energy-error analysis: horizons {bad} outside 1..{c.n_fut}")
+    states = [clip_states(x, f"validation clip {i}") for i, x in enumerate(clips)]
+    H, Y = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std)
+    if len(H) < 3:
+        raise ValueError(f"energy-error analysis: validation clips give {len(H)} windows; need at least 3")
+    _, Y_phys = make_windows(states, c.n_hist, c.n_fut, dtype=np.float64)
+    out = predict_chunked(bundle.params, c, H)
+    e_lat = np.asarray(calib.E_lat(out["z"].astype(np.float64)))
+    e_ref = np.asarray(calib.E_ref(out["refined"].astype(np.float64), out["coarse"].astype(np.float64)))
+    energies = {"E_SDO": np.asarray(energy.joint_energy(e_lat, e_ref, lambda_ref)), "E_lat": e_lat, "E_ref": e_ref}
+    nq = int(layout.nq)
+    s_q, s_qd = calib.state_std[:nq], calib.state_std[nq:]
+    pos_idx = getattr(layout, "pos_idx", None)
+    if pos_idx is None:
+        qb = set(np.asarray(layout.quat_blocks, int).ravel().tolist())
+        pos_idx = [i for i in range(nq) if i not in qb]
+    errors = {}
+    for h in horizons:
+        pred = denormalise(out["refined"][:, h - 1, :].astype(np.float64), bundle.state_mean, bundle.state_std)
+        errors[int(h)] = composite_error(pred, Y_phys[:, h - 1, :], nq, layout.quat_blocks, pos_idx, s_q, s_qd)
+    return energies, errors
+
+
+def energy_error_table(
+    clips: Sequence[Any], layout: Any, bundle: PredictorBundle, calib: Calibration, lambda_ref: float,
+    cfg: CalibrationConfig,
+) -> pd.DataFrame:
+    """Sec. 4.5's table on the validation clips: ``horizon, energy, rho, ci_low, ci_high, n``."""
+    energies, errors = window_energies_and_errors(clips, layout, bundle, calib, lambda_ref, cfg.horizons)
+    return spearman_table(energies, errors, cfg.bootstrap_resamples, cfg.bootstrap_seed)
