@@ -97,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
         return _refuse(str(e))
     except ValueError as e:  # e.g. a corrupt lock file
         return _refuse(f"{args.spec}: {e}")
+    except BrokenPipeError:
+        return 0
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130

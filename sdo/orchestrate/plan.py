@@ -28,6 +28,7 @@ import hashlib
 import itertools
 import json
 import math
+import os
 import subprocess
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -56,7 +57,8 @@ def _code_version(root: str) -> str:
 
 
 def code_version() -> str:
-    return _code_version(str(SDO_ROOT))
+    """sha256 of the sdo sources. ``SDO_CODE_VERSION`` pins it (tests in a tree that others edit)."""
+    return os.environ.get("SDO_CODE_VERSION") or _code_version(str(SDO_ROOT))
 
 
 @lru_cache(maxsize=None)
