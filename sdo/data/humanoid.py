@@ -56,9 +56,40 @@ EULER_ORDER = {
 TORQUE_LIMIT = {"chest": 200.0, "neck": 50.0, "hip": 200.0, "knee": 150.0, "ankle": 90.0,
                 "shoulder": 100.0, "elbow": 60.0}
 
-# Hinge ranges (radians): the min/max over all 20 clips and their mirrors, widened by 0.25 rad and
-# rounded outward to 0.05 (measured with sdo.data.checks.measure_joint_ranges; see the report).
-JOINT_RANGE: dict[str, tuple[float, float]] = {}
+# Hinge ranges (radians): the min/max over all 20 clips and their mirrors at 100 Hz (one cycle),
+# widened by 0.25 rad and rounded outward to 0.05 (re-measured by ``sdo-data check``, which reports any
+# violation). The shoulders' wide x/y ranges are real: dance_a swings an arm through a full circle,
+# which a chain of hinges can only follow by winding one turn.
+JOINT_RANGE: dict[str, tuple[float, float]] = {
+    "chest_y": (-0.60, 1.50),
+    "chest_z": (-0.70, 0.70),
+    "chest_x": (-0.95, 0.95),
+    "neck_z": (-1.60, 1.60),
+    "neck_x": (-0.95, 0.95),
+    "neck_y": (-1.05, 1.15),
+    "right_shoulder_x": (-7.70, 0.50),
+    "right_shoulder_z": (-1.70, 1.60),
+    "right_shoulder_y": (-2.45, 4.45),
+    "right_elbow": (-0.25, 2.70),
+    "left_shoulder_x": (-0.50, 7.70),
+    "left_shoulder_z": (-1.60, 1.70),
+    "left_shoulder_y": (-2.45, 4.45),
+    "left_elbow": (-0.25, 2.70),
+    "right_hip_y": (-2.80, 0.85),
+    "right_hip_x": (-1.25, 0.55),
+    "right_hip_z": (-1.30, 1.65),
+    "right_knee": (-3.05, 0.50),
+    "right_ankle_y": (-1.35, 1.25),
+    "right_ankle_x": (-1.00, 1.15),
+    "right_ankle_z": (-1.25, 1.15),
+    "left_hip_y": (-2.80, 0.85),
+    "left_hip_x": (-0.55, 1.25),
+    "left_hip_z": (-1.65, 1.30),
+    "left_knee": (-3.05, 0.50),
+    "left_ankle_y": (-1.35, 1.25),
+    "left_ankle_x": (-1.15, 1.00),
+    "left_ankle_z": (-1.15, 1.25),
+}
 DEFAULT_RANGE = (-3.2, 3.2)
 
 
@@ -305,3 +336,20 @@ def load_model(xml: str | None = None):
     import mujoco  # noqa: PLC0415
 
     return mujoco.MjModel.from_xml_string(xml if xml is not None else build_humanoid_xml())
+
+
+def layout_from_model(model, rate_hz: float = 100.0):
+    """The :class:`~sdo.data.dataset.Layout` of a compiled model with a free root joint."""
+    import mujoco  # noqa: PLC0415
+
+    from sdo.data.dataset import Layout  # noqa: PLC0415
+
+    if model.njnt < 1 or model.jnt_type[0] != mujoco.mjtJoint.mjJNT_FREE:
+        raise ValueError("model's first joint must be the free root joint")
+    names = tuple(model.joint(i).name for i in range(1, model.njnt))
+    return Layout(
+        nq=int(model.nq), nv=int(model.nv), joint_names=names,
+        quat_blocks=np.array([[3, 4, 5, 6]]), pos_idx=np.r_[0:3, 7:model.nq],
+        body_names=tuple(model.body(i).name for i in range(model.nbody)),
+        site_names=tuple(model.site(i).name for i in range(model.nsite)),
+        main_site="upper_body", rate_hz=float(rate_hz))

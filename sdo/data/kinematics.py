@@ -99,12 +99,42 @@ def resample_local(p: LocalPoses, rate_hz: float) -> LocalPoses:
     )
 
 
+def continuous_euler(r: Rotation, order: str) -> np.ndarray:
+    """Intrinsic Euler angles (T, 3) of a rotation sequence, continuous over time.
+
+    Every rotation has two Tait-Bryan solutions, (a, b, c) with |b| <= pi/2 and (a+pi, pi-b, c+pi),
+    each up to whole turns. Frame 0 takes the first; each later frame takes whichever solution, shifted
+    by whole turns, lies nearest the previous frame's angles (unwrapping). Near gimbal lock (|b| -> 90
+    degrees) this follows the motion through instead of letting the outer angles spin by pi; finally
+    each angle is shifted by a whole turn so that its mean over the sequence lies in [-pi, pi].
+    """
+    e1 = np.atleast_2d(r.as_euler(order))
+    e2 = e1 + np.array([np.pi, 0.0, np.pi])
+    e2[:, 1] = np.pi - e1[:, 1]
+    out = np.empty_like(e1)
+    out[0] = e1[0]
+    two_pi = 2 * np.pi
+    for t in range(1, len(e1)):
+        prev = out[t - 1]
+        best, dist = None, np.inf
+        for cand in (e1[t], e2[t]):
+            c = cand + two_pi * np.round((prev - cand) / two_pi)
+            d = float(np.sum((c - prev) ** 2))
+            if d < dist:
+                best, dist = c, d
+        out[t] = best
+    out -= two_pi * np.round(out.mean(axis=0) / two_pi)
+    return out
+
+
 def rotations_to_hinges(rot: dict[str, Rotation], ang: dict[str, np.ndarray], unwrap: bool = True) -> np.ndarray:
-    """Local rotations -> hinge angles (T, 28) in qpos order (intrinsic Euler, unwrapped over time)."""
+    """Local rotations -> hinge angles (T, 28) in qpos order (intrinsic Euler, continuous over time
+    with :func:`continuous_euler`; ``unwrap=False`` gives the plain principal solution per frame)."""
     cols = []
-    euler = {j: r.as_euler(EULER_ORDER[j]) for j, r in rot.items()}
     if unwrap:
-        euler = {j: np.unwrap(e, axis=0) for j, e in euler.items()}
+        euler = {j: continuous_euler(r, EULER_ORDER[j]) for j, r in rot.items()}
+    else:
+        euler = {j: np.atleast_2d(r.as_euler(EULER_ORDER[j])) for j, r in rot.items()}
     for h in hinge_names():
         j = hinge_body(h)
         if j in REVOLUTE:
@@ -300,3 +330,30 @@ def with_floor(p: Poses, model) -> Poses:
     pos = p.root_pos.copy()
     pos[:, 2] -= off
     return replace(p, root_pos=pos)
+
+
+def poses_to_trajectory(p: Poses, model, name: str, collection: str, loop: bool, source_fps: float,
+                        floor: bool = True):
+    """Finish a motion: optional floor shift, qvel by finite differences, FK, site velocities."""
+    from sdo.data.dataset import Trajectory  # noqa: PLC0415
+
+    if floor:
+        p = with_floor(p, model)
+    qpos = p.qpos()
+    qvel = finite_diff_qvel(qpos, p.rate_hz)
+    fk = forward_kinematics(model, qpos)
+    cvel = site_velocities(fk.site_xpos, fk.site_xmat, p.rate_hz)
+    return Trajectory(name=name, collection=collection, qpos=qpos, qvel=qvel, xpos=fk.xpos, xquat=fk.xquat,
+                      site_xpos=fk.site_xpos, site_xmat=fk.site_xmat, site_cvel=cvel, loop=loop,
+                      source_fps=source_fps, rate_hz=p.rate_hz)
+
+
+def clip_trajectory(clip: RawClip, model, rate_hz: float = 100.0, mirror: bool = False, loop_cycles: int = 1,
+                    blend_s: float = 0.1):
+    """A DeepMimic clip as a :class:`~sdo.data.dataset.Trajectory` on the humanoid model
+    (mirrored copies are named ``<name>_mirror``; looping clips cycled ``loop_cycles`` times)."""
+    p = clip_poses(clip, rate_hz, mirror=mirror)
+    if clip.loop and loop_cycles > 1:
+        p = cycle(p, loop_cycles, blend_s)
+    return poses_to_trajectory(p, model, clip.name + ("_mirror" if mirror else ""), clip.collection,
+                               clip.loop, clip.fps)
