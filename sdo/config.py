@@ -131,6 +131,9 @@ class MimicConfig(Strict):
 
 
 class EnvConfig(Strict):
+    # trajectories to track (dataset names); None = the stage's role: the validation subset for a
+    # validation stage, the formal reference for diagnostic and formal stages
+    references: list[str] | None = None
     episode_steps: int = 1000
     physics_dt: float = 0.002
     substeps: int = 5
