@@ -1,0 +1,603 @@
+"""Study report: results tables in, ``reports/<study>/`` out (figures, tables, paired stats, index.html).
+
+The integrator fills :class:`StudyTables` from the run store / MLflow (see
+:func:`build_report_from_spec`); :func:`build_report` needs nothing but pandas DataFrames, so it also runs
+on CSV files (:meth:`StudyTables.from_dir`).  Anything missing — no runs, half-finished runs, a stage not
+run yet, no Spearman table — is listed in ``ReportResult.missing`` and on the index page, and the rest is
+built.
+
+Staleness: ``manifest.json`` records, for every figure and table, the sha256 of its input data and the
+code version (hash of this package's source + matplotlib version).  An artifact whose inputs and code are
+unchanged and whose files exist is not rebuilt; one whose inputs changed is rebuilt.
+"""
+from __future__ import annotations
+
+import hashlib
+import html
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from analysis import figures as F
+from analysis import tables as T
+from analysis.stats import compare_family
+
+__all__ = [
+    "StudyTables",
+    "ReportResult",
+    "ReportSourceUnavailable",
+    "build_report",
+    "build_report_from_spec",
+    "code_version",
+    "COMPLETE_STATUSES",
+]
+
+COMPLETE_STATUSES = frozenset({"done", "complete", "completed", "finished", "success", "succeeded", "ok"})
+RUN_COLUMNS = ["stage", "kind", "condition", "seed", "run_key", "status", "total_timesteps", "eval_return",
+               "eval_episode_length", *F.SWEEP_PARAMS]
+FAMILY = {"return": "eval_return", "episode_length": "eval_episode_length"}
+
+
+class ReportSourceUnavailable(RuntimeError):
+    """The run-store reader (``sdo.orchestrate.report_source``) is not available."""
+
+
+# ----------------------------------------------------------------------------------------- inputs
+@dataclass
+class StudyTables:
+    """What a report is built from (any of it may be missing).
+
+    runs:     one row per run: stage, kind, condition, seed, run_key, status, total_timesteps,
+              eval_return, eval_episode_length, plus swept params beta, lambda_ref, tau_energy, tau_distance
+    curves:   long table run_key, stage, condition, seed, step, metric, value
+    spearman: horizon, energy (E_SDO | E_lat | E_ref), rho, ci_low, ci_high, n
+    lock:     the locked parameter values {beta, lambda_ref, tau_energy, tau_distance} or None
+    roles:    role, clips, windows (Table 3)
+    settings: {"ppo": {...}, "sdo": {...}} as run (Table 4)
+    """
+
+    runs: pd.DataFrame | None = None
+    curves: pd.DataFrame | None = None
+    spearman: pd.DataFrame | None = None
+    lock: dict | None = None
+    roles: pd.DataFrame | None = None
+    settings: dict | None = None
+
+    @classmethod
+    def from_dir(cls, path: str | os.PathLike) -> "StudyTables":
+        """Read ``runs.csv, curves.csv, spearman.csv, roles.csv, lock.json, settings.json`` (each optional)."""
+        p = Path(path)
+        if not p.is_dir():
+            raise FileNotFoundError(f"{p}: not a directory")
+
+        def csv(name):
+            f = p / name
+            if not f.exists():
+                return None
+            try:
+                return pd.read_csv(f)
+            except pd.errors.EmptyDataError:
+                return pd.DataFrame()
+            except Exception as e:  # noqa: BLE001 - one-line message for the CLI
+                raise ValueError(f"{f}: cannot read CSV: {e}") from None
+
+        def js(name):
+            f = p / name
+            if not f.exists():
+                return None
+            try:
+                return json.loads(f.read_text())
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{f}: invalid JSON: {e}") from None
+
+        return cls(runs=csv("runs.csv"), curves=csv("curves.csv"), spearman=csv("spearman.csv"),
+                   lock=js("lock.json"), roles=csv("roles.csv"), settings=js("settings.json"))
+
+
+@dataclass(frozen=True)
+class ReportResult:
+    out_dir: Path
+    index_html: Path
+    built: list[str]
+    skipped: list[str]
+    missing: list[str]
+    files: dict[str, list[str]]
+    paired: dict | None = None
+
+
+# ------------------------------------------------------------------------------------------ hashing
+def _pkg_source_hash() -> str:
+    h = hashlib.sha256()
+    here = Path(__file__).resolve().parent
+    for name in ("figures.py", "tables.py", "report.py", "stats.py"):
+        h.update((here / name).read_bytes())
+    import matplotlib
+
+    h.update(matplotlib.__version__.encode())
+    return h.hexdigest()
+
+
+def code_version() -> str:
+    """Version of the code that draws the artifacts (changes when the analysis source changes)."""
+    return "analysis-" + _pkg_source_hash()[:16]
+
+
+_SORT_KEYS = ["stage", "kind", "condition", "seed", "run_key", "energy", "horizon", "metric", "step", "role"]
+
+
+def _canon(obj: Any) -> Any:
+    if isinstance(obj, pd.DataFrame):
+        df = obj.copy()
+        keys = [k for k in _SORT_KEYS if k in df.columns]
+        if keys:
+            df = df.sort_values(keys, kind="stable", key=lambda s: s.astype(str))
+        return {"__df__": df.to_csv(index=False, float_format="%.17g")}
+    if isinstance(obj, Mapping):
+        return {str(k): _canon(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [_canon(v) for v in obj]
+    if isinstance(obj, (np.generic,)):
+        return obj.item()
+    if isinstance(obj, float) and math.isnan(obj):
+        return "NaN"
+    return obj
+
+
+def inputs_hash(*objs: Any) -> str:
+    """sha256 of a canonical serialisation of DataFrames / dicts / scalars."""
+    blob = json.dumps(_canon(list(objs)), sort_keys=True, default=str).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return str(o)
+
+
+def _dump_json(obj: Any) -> str:
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        if isinstance(x, np.generic):
+            return clean(x.item())
+        return x
+
+    return json.dumps(clean(obj), indent=2, default=_json_default, allow_nan=False) + "\n"
+
+
+# ------------------------------------------------------------------------------------- run selection
+def _normalise_runs(runs: pd.DataFrame | None) -> pd.DataFrame:
+    if runs is None:
+        runs = pd.DataFrame()
+    runs = runs.copy()
+    for c in RUN_COLUMNS:
+        if c not in runs.columns:
+            runs[c] = np.nan
+    for c in ("eval_return", "eval_episode_length", "total_timesteps", *F.SWEEP_PARAMS):
+        runs[c] = pd.to_numeric(runs[c], errors="coerce")
+    runs["kind"] = runs["kind"].where(runs["kind"].notna(), runs["stage"])
+    extra = [c for c in runs.columns if c not in RUN_COLUMNS]
+    return runs[RUN_COLUMNS + extra]
+
+
+def _is_complete(runs: pd.DataFrame) -> pd.Series:
+    status = runs["status"]
+    done = status.astype(str).str.lower().isin(COMPLETE_STATUSES)
+    return (done | status.isna()) & runs["eval_return"].notna()
+
+
+def _stage_rows(runs: pd.DataFrame, kind: str) -> pd.DataFrame:
+    k = runs["kind"].astype(str)
+    s = runs["stage"].astype(str)
+    return runs[(k == kind) | (s == kind) | s.str.startswith(kind)]
+
+
+def _run_name(r: pd.Series) -> str:
+    seed = r["seed"]
+    seed = int(seed) if isinstance(seed, (int, float, np.number)) and pd.notna(seed) and float(seed).is_integer() else seed
+    return f"{r['stage']}/{r['condition']}/seed={seed}"
+
+
+def _check_stage(runs: pd.DataFrame, kind: str, missing: list[str]) -> pd.DataFrame:
+    """Complete runs of ``kind``; records what is missing (no runs, unfinished runs, no eval)."""
+    rows = _stage_rows(runs, kind)
+    if rows.empty:
+        missing.append(f"{kind} stage: no runs recorded")
+        return rows
+    ok = _is_complete(rows)
+    bad = rows[~ok]
+    if len(bad):
+        desc = []
+        for _, r in bad.head(8).iterrows():
+            st = r["status"] if pd.notna(r["status"]) else "no status"
+            if str(st).lower() in COMPLETE_STATUSES:
+                st = f"{st}, no eval_return"
+            desc.append(f"{_run_name(r)} ({st})")
+        more = f", ... (+{len(bad) - 8})" if len(bad) > 8 else ""
+        missing.append(f"{kind} stage: {len(bad)} of {len(rows)} runs not finished: " + ", ".join(desc) + more)
+    done = rows[ok]
+    if done.empty:
+        missing.append(f"{kind} stage: no finished runs")
+    return done
+
+
+def _coerce_seed(df: pd.DataFrame) -> pd.DataFrame:
+    df = df.copy()
+    s = pd.to_numeric(df["seed"], errors="coerce")
+    if s.notna().all() and (s % 1 == 0).all():
+        df["seed"] = s.astype(int)
+    return df
+
+
+# ----------------------------------------------------------------------------------------- artifacts
+@dataclass
+class _Artifact:
+    name: str
+    title: str
+    kind: str  # "figure" | "table"
+    inputs: tuple
+    build: Callable[[Path], list[Path]]
+    caption: str = ""
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
+
+
+def _figure_artifact(name, title, caption, inputs, make) -> _Artifact:
+    def build(out: Path) -> list[Path]:
+        fig = make()
+        return F.save_figure(fig, out / "figures" / name)
+
+    return _Artifact(name, title, "figure", inputs, build, caption)
+
+
+def _table_artifact(name, title, caption, df: pd.DataFrame, floatfmt=None) -> _Artifact:
+    def build(out: Path) -> list[Path]:
+        return T.write_table(df, out / "tables" / name, floatfmt)
+
+    return _Artifact(name, title, "table", (df,), build, caption, {name: df})
+
+
+def _load_manifest(path: Path) -> dict:
+    if not path.exists():
+        return {}
+    try:
+        m = json.loads(path.read_text())
+        return m if isinstance(m, dict) else {}
+    except (json.JSONDecodeError, OSError):
+        return {}
+
+
+# ---------------------------------------------------------------------------------------- builder
+def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
+                 provenance: Mapping[str, Any] | None = None, n_boot: int = 10_000, seed: int = 0,
+                 alpha: float = 0.05, force: bool = False) -> ReportResult:
+    """Write the study report into ``out_dir`` and return what was built, skipped and missing."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    missing: list[str] = []
+    provenance = dict(provenance or {})
+    runs = _normalise_runs(tables.runs)
+    if tables.runs is None or len(tables.runs) == 0:
+        missing.append("runs: the store has no runs")
+    T.atomic_write_text(out / "runs.csv", runs.to_csv(index=False))
+    T.atomic_write_text(out / "provenance.json", _dump_json(provenance))
+
+    curves = tables.curves
+    if curves is None or len(curves) == 0:
+        missing.append("curves: no training curves recorded")
+        curves = None
+    else:
+        need = [c for c in ("stage", "condition", "seed", "step", "metric", "value") if c not in curves.columns]
+        if need:
+            missing.append(f"curves: missing column(s) {need}; training curves not drawn")
+            curves = None
+        else:
+            curves = curves.copy()
+            curves["value"] = pd.to_numeric(curves["value"], errors="coerce")
+            curves["step"] = pd.to_numeric(curves["step"], errors="coerce")
+
+    artifacts: list[_Artifact] = []
+
+    # ---- Fig. 3: validation candidates
+    val = _check_stage(runs, "validation", missing)
+    if not val.empty:
+        cols = ["stage", "condition", "seed", "eval_return", *F.SWEEP_PARAMS]
+        val_in = _coerce_seed(val[cols])
+        if not tables.lock:
+            missing.append("lock: no locked configuration recorded; Fig. 3 drawn without the diamond")
+        lock = dict(tables.lock) if tables.lock else None
+        artifacts.append(_figure_artifact(
+            "fig3_validation", "Fig. 3 — validation candidates",
+            "Repeated multi-seed validation candidates (points: seeds; bars: mean ± sd); the diamond marks "
+            "the configuration locked before the formal study.",
+            (val_in, lock), lambda: F.fig_validation_candidates(val_in, lock)))
+
+    # ---- Fig. 4: Spearman
+    sp = tables.spearman
+    if sp is None or len(sp) == 0:
+        missing.append("spearman: no energy-error analysis recorded; Fig. 4 not built")
+    else:
+        need = [c for c in ("horizon", "energy", "rho") if c not in sp.columns]
+        if need:
+            missing.append(f"spearman: missing column(s) {need}; Fig. 4 not built")
+        else:
+            sp_in = sp.copy()
+            artifacts.append(_figure_artifact(
+                "fig4_spearman", "Fig. 4 — energy vs prediction error",
+                "Spearman correlation of E_SDO, E_lat and E_ref with composite future-state error by "
+                "horizon; bands are bootstrap 95% CIs.", (sp_in,), lambda: F.fig_spearman(sp_in)))
+            artifacts.append(_table_artifact("table_spearman", "Spearman table", "", sp_in,
+                                             {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
+
+    # ---- Fig. 5: diagnostic
+    diag = _check_stage(runs, "diagnostic", missing)
+    if not diag.empty:
+        diag_in = _coerce_seed(diag[["stage", "condition", "seed", "eval_return"]])
+        dcurves = None
+        if curves is not None:
+            dcurves = _stage_rows(curves.assign(kind=curves["stage"]), "diagnostic")
+            dcurves = dcurves[dcurves["metric"] == "train/mimic_return"].drop(columns="kind")
+            if dcurves.empty:
+                dcurves = None
+        if dcurves is None:
+            missing.append("diagnostic stage: no training-return curves; Fig. 5(a) left empty")
+        for c in ("baseline", "ungated", "sdo"):
+            if c not in set(diag_in["condition"]):
+                missing.append(f"diagnostic stage: no finished {c} run")
+        artifacts.append(_figure_artifact(
+            "fig5_diagnostic", "Fig. 5 — ungated-prior diagnostic",
+            "(a) training return (includes the SDO bonus) and (b) deterministic return under the common "
+            "SDO-free evaluator for baseline, ungated prior and full SDO.",
+            (diag_in, dcurves), lambda: F.fig_diagnostic(diag_in, dcurves)))
+
+    # ---- formal: Fig. 6, Table 5, paired.json
+    formal = _check_stage(runs, "formal", missing)
+    paired: dict | None = None
+    if not formal.empty:
+        formal_in = _coerce_seed(formal[["stage", "condition", "seed", "eval_return", "eval_episode_length"]])
+        conds = set(formal_in["condition"])
+        for c in ("baseline", "sdo"):
+            if c not in conds:
+                missing.append(f"formal stage: no finished {c} run")
+        b_seeds = set(formal_in.loc[formal_in["condition"] == "baseline", "seed"])
+        t_seeds = set(formal_in.loc[formal_in["condition"] == "sdo", "seed"])
+        for s in sorted(b_seeds ^ t_seeds, key=str):
+            has = "baseline" if s in b_seeds else "sdo"
+            other = "sdo" if has == "baseline" else "baseline"
+            missing.append(f"formal stage: seed {s} has a finished {has} run but no finished {other} run (unpaired)")
+        if b_seeds & t_seeds:
+            artifacts.append(_figure_artifact(
+                "fig6_paired", "Fig. 6 — paired formal results",
+                "(a) deterministic MimicReward return with the SDO bonus disabled, (b) episode length; a line "
+                "joins the two runs of each seed, diamonds show condition means.",
+                (formal_in,), lambda: F.fig_paired(formal_in)))
+        family = {}
+        for name, col in FAMILY.items():
+            wide = F.paired_wide(formal_in, col)
+            if len(wide) == 0:
+                missing.append(f"formal stage: no paired {col} values")
+                continue
+            artifacts.append(_table_artifact(
+                f"table5_{name}", f"Table 5 — paired {name.replace('_', ' ')}",
+                "Per-seed paired deterministic evaluation (β_eval = 0) with the mean row; relative difference "
+                "of the mean row is mean(d)/|mean(baseline)|.", T.table5_paired(wide),
+                {"baseline": ".4f", "sdo": ".4f", "difference": "+.4f", "relative_difference_pct": "+.3f"}))
+            if len(wide) < 2:
+                missing.append(f"formal stage: only {len(wide)} paired seed(s) for {col}; statistics need 2")
+                continue
+            family[name] = (wide["baseline"].to_numpy(float), wide["sdo"].to_numpy(float), list(wide.index))
+        if family:
+            fam = compare_family({k: v[:2] for k, v in family.items()}, alpha=alpha, n_boot=n_boot, seed=seed)
+            paired = fam.to_dict()
+            for k, v in family.items():
+                paired["comparisons"][k]["seeds"] = [x.item() if isinstance(x, np.generic) else x for x in v[2]]
+    if paired is None:
+        paired = {"available": False, "reason": "no formal baseline/sdo pairs (see missing)"}
+    else:
+        paired["available"] = True
+    T.atomic_write_text(out / "paired.json", _dump_json(paired))
+
+    # ---- training curves per stage
+    if curves is not None:
+        for stage, g in curves.groupby("stage", sort=True):
+            g = g.copy()
+            name = "curves_" + "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in str(stage))
+            artifacts.append(_figure_artifact(
+                name, f"Training curves — {stage}",
+                "Training metrics per condition, mean ± sd over seeds.", (g,),
+                lambda g=g, stage=stage: F.fig_training_curves(g, title=f"Training curves: {stage} (mean ± sd over seeds)")))
+
+    # ---- Tables 3 and 4
+    if tables.roles is None or len(tables.roles) == 0:
+        missing.append("roles: no data-role summary recorded; Table 3 not built")
+    else:
+        try:
+            artifacts.append(_table_artifact("table3_roles", "Table 3 — data roles", "", T.table3_roles(tables.roles)))
+        except ValueError as e:
+            missing.append(str(e))
+    if not tables.settings:
+        missing.append("settings: no PPO/SDO settings recorded; Table 4 not built")
+    else:
+        artifacts.append(_table_artifact("table4_settings", "Table 4 — PPO and SDO settings as run", "",
+                                         T.table4_settings(tables.settings)))
+
+    # ---- build what is stale
+    manifest_path = out / "manifest.json"
+    old = _load_manifest(manifest_path).get("artifacts", {})
+    cv = code_version()
+    new_entries: dict[str, dict] = {}
+    built, skipped = [], []
+    files: dict[str, list[str]] = {}
+    for a in artifacts:
+        h = inputs_hash(*a.inputs)
+        prev = old.get(a.name)
+        fresh = (not force and prev is not None and prev.get("inputs_sha256") == h
+                 and prev.get("code_version") == cv
+                 and all((out / f).exists() for f in prev.get("outputs", [])) and prev.get("outputs"))
+        if fresh:
+            skipped.append(a.name)
+            rel = list(prev["outputs"])
+        else:
+            try:
+                paths = a.build(out)
+            except Exception as e:  # noqa: BLE001 - a bad input table must not sink the whole report
+                missing.append(f"{a.name}: could not be built: {type(e).__name__}: {e}")
+                continue
+            built.append(a.name)
+            rel = [str(Path(p).relative_to(out)) for p in paths]
+        files[a.name] = rel
+        new_entries[a.name] = {"kind": a.kind, "inputs_sha256": h, "code_version": cv, "outputs": rel}
+    # outputs of artifacts that can no longer be built are removed (a stale figure would mislead)
+    for name, prev in old.items():
+        if name not in new_entries:
+            for f in prev.get("outputs", []):
+                p = out / f
+                if p.exists() and p.is_file():
+                    p.unlink()
+    manifest = {
+        "study": study,
+        "code_version": cv,
+        "provenance_code_version": provenance.get("code_version"),
+        "artifacts": new_entries,
+        "missing": missing,
+    }
+    T.atomic_write_text(manifest_path, _dump_json(manifest))
+
+    index = out / "index.html"
+    T.atomic_write_text(index, _render_index(study, artifacts, files, missing, paired, provenance, runs))
+    return ReportResult(out_dir=out, index_html=index, built=built, skipped=skipped, missing=missing,
+                        files=files, paired=paired)
+
+
+# ------------------------------------------------------------------------------------------- HTML
+_PAIRED_ROWS = [
+    ("n", "pairs (seeds)"), ("mean_baseline", "mean baseline"), ("sd_baseline", "sd baseline"),
+    ("mean_treatment", "mean sdo"), ("sd_treatment", "sd sdo"), ("mean_diff", "mean paired difference"),
+    ("sd_diff", "sd of differences"), ("dz", "d_z"), ("hedges_g", "Hedges' g (bias-corrected d_z)"),
+    ("t_statistic", "paired t"), ("t_pvalue", "paired t p"), ("t_pvalue_holm", "t p (Holm)"),
+    ("t_pvalue_bh", "t p (BH)"), ("ci_low", "t CI low"), ("ci_high", "t CI high"),
+    ("wilcoxon_statistic", "Wilcoxon W"), ("wilcoxon_pvalue", "Wilcoxon p"), ("wilcoxon_method", "Wilcoxon method"),
+    ("wilcoxon_pvalue_holm", "Wilcoxon p (Holm)"), ("min_exact_pvalue", "smallest exact p at this n"),
+    ("perm_pvalue", "sign-flip permutation p"), ("boot_ci_low", "BCa bootstrap CI low"),
+    ("boot_ci_high", "BCa bootstrap CI high"), ("hodges_lehmann", "Hodges-Lehmann"),
+    ("hl_ci_low", "HL CI low"), ("hl_ci_high", "HL CI high"), ("n_positive", "positive pairs"),
+    ("mean_relative_diff_pct", "mean relative difference (%)"),
+    ("relative_mean_diff_pct", "relative difference of means (%)"),
+    ("min_detectable_dz", "min detectable d_z (80 %)"), ("n_required", "seeds for observed d_z (80 %)"),
+]
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return html.escape(str(v))
+
+
+def paired_summary_frame(paired: Mapping[str, Any]) -> pd.DataFrame:
+    comps = paired.get("comparisons", {})
+    rows = []
+    for key, label in _PAIRED_ROWS:
+        rows.append({"statistic": label, **{name: _fmt(c.get(key)) for name, c in comps.items()}})
+    return pd.DataFrame(rows)
+
+
+def _render_index(study, artifacts, files, missing, paired, provenance, runs) -> str:
+    e = html.escape
+    parts = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>SDO report — {e(study)}</title>",
+        "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
+        "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;font-size:13px}"
+        "img{max-width:100%;border:1px solid #eee}.missing{background:#fff4e5;border:1px solid #f0a030;"
+        "padding:.5em 1em}figure{margin:1.5em 0}figcaption{color:#444;font-size:14px}</style></head><body>",
+        f"<h1>SDO study report: {e(study)}</h1>",
+        "<p>Files: <a href='runs.csv'>runs.csv</a> · <a href='paired.json'>paired.json</a> · "
+        "<a href='provenance.json'>provenance.json</a> · <a href='manifest.json'>manifest.json</a></p>",
+    ]
+    if missing:
+        parts.append("<div class='missing'><h2>Missing or incomplete</h2><ul>")
+        parts += [f"<li>{e(m)}</li>" for m in missing]
+        parts.append("</ul></div>")
+    else:
+        parts.append("<p>Nothing missing: every stage has finished runs.</p>")
+    n = len(runs)
+    if n:
+        counts = runs.groupby(["kind", "status"], dropna=False).size().reset_index(name="runs")
+        parts.append(f"<h2>Runs ({n})</h2>" + counts.to_html(index=False, na_rep="—"))
+    parts.append("<h2>Paired formal comparison (baseline vs sdo)</h2>")
+    if paired.get("available"):
+        parts.append("<p>Family: " + ", ".join(e(x) for x in paired["family"]) +
+                     "; Holm and Benjamini–Hochberg adjustments across it.</p>")
+        parts.append(paired_summary_frame(paired).to_html(index=False, escape=False))
+        warns = sorted({w for c in paired["comparisons"].values() for w in c.get("warnings", [])})
+        if warns:
+            parts.append("<ul>" + "".join(f"<li>{e(w)}</li>" for w in warns) + "</ul>")
+    else:
+        parts.append(f"<p>Not available: {e(paired.get('reason', ''))}</p>")
+    for a in artifacts:
+        if a.name not in files:
+            continue
+        if a.kind == "figure":
+            png = next((f for f in files[a.name] if f.endswith(".png")), None)
+            pdf = next((f for f in files[a.name] if f.endswith(".pdf")), None)
+            parts.append(f"<figure id='{e(a.name)}'><h2>{e(a.title)}</h2>")
+            if png:
+                parts.append(f"<img src='{e(png)}' alt='{e(a.title)}'>")
+            parts.append(f"<figcaption>{e(a.caption)}" + (f" (<a href='{e(pdf)}'>PDF</a>)" if pdf else "") +
+                         "</figcaption></figure>")
+    for a in artifacts:
+        if a.name not in files or a.kind != "table":
+            continue
+        df = next(iter(a.tables.values()))
+        links = " · ".join(f"<a href='{e(f)}'>{e(Path(f).suffix[1:])}</a>" for f in files[a.name])
+        parts.append(f"<h2 id='{e(a.name)}'>{e(a.title)}</h2>")
+        if a.caption:
+            parts.append(f"<p>{e(a.caption)}</p>")
+        parts.append(df.to_html(index=False, na_rep="—", float_format=lambda x: f"{x:.4f}") + f"<p>{links}</p>")
+    if provenance:
+        parts.append("<h2>Provenance</h2><pre>" + e(_dump_json(provenance)) + "</pre>")
+    parts.append("</body></html>\n")
+    return "\n".join(parts)
+
+
+# ----------------------------------------------------------------------------------- spec entry
+def build_report_from_spec(spec_path: str | os.PathLike | None, out_dir: str | os.PathLike | None = None,
+                           store: str | os.PathLike | None = None, *, experiment: str | None = None,
+                           **kwargs: Any) -> ReportResult:
+    """Report for a study spec (or an MLflow experiment) via the run store.
+
+    Contract with the engine (filled by the integrator): ``sdo.orchestrate.report_source.collect_study(
+    spec_path=..., store=..., experiment=...)`` returns ``(tables: StudyTables, study: str,
+    provenance: dict)``.  It is imported lazily, so ``analysis`` itself never imports the engine.
+    ``out_dir`` defaults to ``reports/<study>``.
+    """
+    try:
+        from sdo.orchestrate.report_source import collect_study  # type: ignore[import-not-found]
+    except ImportError as err:
+        raise ReportSourceUnavailable(
+            "study reports need sdo.orchestrate.report_source.collect_study (the run-store reader), "
+            f"which is not available ({err}); use `sdo-report --tables DIR` or `sdo-report paired FILE.csv`"
+        ) from None
+    got = collect_study(spec_path=spec_path, store=store, experiment=experiment)
+    if isinstance(got, Mapping):
+        tables, study, prov = got["tables"], got["study"], got.get("provenance", {})
+    else:
+        tables, study, prov = got
+    out = Path(out_dir) if out_dir is not None else Path("reports") / str(study)
+    return build_report(tables, out, study=str(study), provenance=prov, **kwargs)
