@@ -195,31 +195,36 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
 
 def append_aligned(a: Poses, b: Poses, blend_s: float) -> Poses:
     """Append ``b`` to ``a``: ``b`` is rotated about z and translated so its first frame's root
-    position (x, y) and heading equal ``a``'s last frame's; ``b``'s first frame is dropped (it coincides
-    with ``a``'s last), and the remaining mismatch at the join (hinge angles, root height, root tilt) is
-    faded out over ``blend_s`` seconds of ``b`` with a smoothstep weight."""
+    position (x, y) and heading equal ``a``'s last frame's, and ``b``'s first frame is dropped (it takes
+    the place of ``a``'s last). The remaining mismatch at the join -- hinge angles, root height, root
+    tilt -- is split: both sides meet halfway, the offsets fading out with a smoothstep weight over
+    ``blend_s`` seconds before the join (in ``a``) and after it (in ``b``)."""
     if a.rate_hz != b.rate_hz:
         raise ValueError("cannot join motions of different rates")
     dpsi = heading(a.root_quat[-1]) - heading(b.root_quat[0])
     rz = Rotation.from_rotvec([0.0, 0.0, dpsi])
-    pos = (b.root_pos - b.root_pos[0] * np.array([1.0, 1.0, 0.0])) @ rz.as_matrix().T
-    pos[:, :2] += a.root_pos[-1, :2]
-    rot = rz * wxyz_to_rot(b.root_quat)
-    hinges = b.hinges.copy()
-    # shift b's angles by whole turns so they start near a's end, then fade the rest
-    hinges += 2 * np.pi * np.round((a.hinges[-1] - hinges[0]) / (2 * np.pi))
-    d_h = a.hinges[-1] - hinges[0]
-    d_z = a.root_pos[-1, 2] - pos[0, 2]
-    resid = (wxyz_to_rot(a.root_quat[-1]) * rot[0].inv()).as_rotvec()
-    k = np.arange(b.frames)
-    w = 1.0 - _smoothstep(k / max(blend_s * b.rate_hz, 1e-9))  # 1 at the join, 0 after blend_s
-    hinges += w[:, None] * d_h
-    pos[:, 2] += w * d_z
-    rot = Rotation.from_rotvec(w[:, None] * resid[None, :]) * rot
-    quat = rot_to_wxyz(rot)
-    q_all = quat_continuous(np.concatenate([a.root_quat, quat[1:]]))
-    return Poses(a.rate_hz, np.concatenate([a.root_pos, pos[1:]]), q_all,
-                 np.concatenate([a.hinges, hinges[1:]]))
+    pos_b = (b.root_pos - b.root_pos[0] * np.array([1.0, 1.0, 0.0])) @ rz.as_matrix().T
+    pos_b[:, :2] += a.root_pos[-1, :2]
+    rot_b = rz * wxyz_to_rot(b.root_quat)
+    rot_a = wxyz_to_rot(a.root_quat)
+    h_a, h_b, pos_a = a.hinges.copy(), b.hinges.copy(), a.root_pos.copy()
+    # shift b's angles by whole turns so they start near a's end, then split the rest
+    h_b += 2 * np.pi * np.round((h_a[-1] - h_b[0]) / (2 * np.pi))
+    d_h = (h_a[-1] - h_b[0]) / 2
+    d_z = (pos_a[-1, 2] - pos_b[0, 2]) / 2
+    half = (rot_a[-1] * rot_b[0].inv()).as_rotvec() / 2  # world-frame tilt residual, half each side
+    n = max(blend_s * a.rate_hz, 1e-9)
+    w_b = 1.0 - _smoothstep(np.arange(b.frames) / n)  # 1 at the join, 0 after blend_s
+    w_a = (1.0 - _smoothstep(np.arange(a.frames) / n))[::-1]
+    h_b += w_b[:, None] * d_h
+    h_a -= w_a[:, None] * d_h
+    pos_b[:, 2] += w_b * d_z
+    pos_a[:, 2] -= w_a * d_z
+    rot_b = Rotation.from_rotvec(w_b[:, None] * half[None, :]) * rot_b
+    rot_a = Rotation.from_rotvec(-w_a[:, None] * half[None, :]) * rot_a
+    quat = np.concatenate([rot_to_wxyz(rot_a)[:-1], rot_to_wxyz(rot_b)])
+    return Poses(a.rate_hz, np.concatenate([pos_a[:-1], pos_b]), quat_continuous(quat),
+                 np.concatenate([h_a[:-1], h_b]))
 
 
 def compose(parts: list[Poses], blend_s: float) -> Poses:
