@@ -342,6 +342,7 @@ class ImitationEnv:
 
     # ------------------------------------------------------------------------------------ API
     def reset(self, rng: jax.Array, params: EnvParams | None = None) -> State:
+        """Random reference-state initialisation: uniform trajectory, uniform start frame (see module doc)."""
         p = self.params if params is None else params
         rng, k_traj, k_t = jax.random.split(rng, 3)
         R = p.ref_len.shape[0]
@@ -349,6 +350,13 @@ class ImitationEnv:
         L = p.ref_len[traj]
         room = jnp.minimum(self.reset_margin, L // 2)
         t = jax.random.randint(k_t, (), 0, jnp.maximum(L - 1 - room, 1))
+        return self.reset_at(traj, t, rng, p)
+
+    def reset_at(self, traj, t, rng: jax.Array, params: EnvParams | None = None) -> State:
+        """The state copied from reference ``traj`` at frame ``t`` (absolute root x,y included)."""
+        p = self.params if params is None else params
+        traj = jnp.asarray(traj, jnp.int32)
+        t = jnp.asarray(t, jnp.int32)
         qpos = p.ref_qpos[traj, t]
         qvel = p.ref_qvel[traj, t]
         data = self._data0.replace(qpos=qpos, qvel=qvel)
