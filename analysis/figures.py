@@ -120,15 +120,18 @@ def fig_validation_candidates(runs: pd.DataFrame, lock: dict | None = None, *, m
         ax.errorbar(i, m, yerr=sd, fmt="_", color="#2166ac", markersize=16, capsize=3, zorder=3,
                     label="mean ± sd" if i == 0 else None)
         if _matches_lock(row, lock, params):
-            locked_seen = True
             ax.scatter([i], [m], marker="D", s=90, color="#b2182b", edgecolor="black", zorder=4,
-                       label=f"locked ({m:.3f})")
-    labels = [config_label(r, params) if params else str(i) for i, (r, _) in enumerate(summary)]
+                       label=None if locked_seen else "locked configuration (mean)", gid="locked")
+            locked_seen = True
+    varying = [p for p in params if df[p].nunique(dropna=False) > 1] or params
+    fixed = [p for p in params if p not in varying]
+    labels = [config_label(r, varying) if varying else str(i) for i, (r, _) in enumerate(summary)]
     if "stage" in keys and len(stages) > 1:
         labels = [f"{r.get('stage')}: {lab}" for (r, _), lab in zip(summary, labels)]
     ax.set_xticks(range(len(summary)))
     ax.set_xticklabels(labels, rotation=60, ha="right", fontsize=7)
-    ax.set_xlabel("candidate configuration")
+    ax.set_xlabel("candidate configuration" + (
+        " (fixed: " + config_label(summary[0][0], fixed) + ")" if fixed else ""))
     ax.set_ylabel("deterministic return (β_eval = 0)")
     title = "Fig. 3  Validation candidates (per-seed returns)"
     if lock and not locked_seen:
