@@ -367,3 +367,17 @@ def build_dataset(cfg) -> MotionDataset:
     for ref in cfg.references:
         add(build_reference(ref, raw, model, cfg.rate_hz).trajectory, f"references ({ref.name})")
     return MotionDataset(xml, layout, trajs, resolve_roles(cfg.roles, trajs))
+
+
+def _atomic_write_text(path: str | Path, text: str) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
