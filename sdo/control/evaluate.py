@@ -84,8 +84,4 @@ def evaluate(policy_params: Any, obs_stats: RunningStats, env: ImitationEnv, n_e
         _CACHE[key] = make_evaluator(env, n_envs, steps, activation, normalize, deterministic)
     p = env.params if env_params is None else env_params
     out = _CACHE[key](policy_params, obs_stats, p, jax.random.PRNGKey(seed))
-    out = {k: float(v) for k, v in jax.device_get(out).items()}
-    for k in ("eval_return", "eval_episode_length"):
-        if not np.isfinite(out[k]):
-            out[k] = 0.0 if k == "eval_episode_length" else out[k]
-    return out
+    return {k: float(v) for k, v in jax.device_get(out).items()}
