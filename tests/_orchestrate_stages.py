@@ -33,8 +33,18 @@ def _maybe_crash(ctx, step: int) -> None:
             os._exit(17)
 
 
+def _record_env(ctxs) -> None:
+    """What the executor gave this process (a plain file, not an artifact: results stay executor-free)."""
+    seen = {k: os.environ.get(k) for k in ("JAX_PLATFORMS", "XLA_PYTHON_CLIENT_MEM_FRACTION", "CUDA_VISIBLE_DEVICES")}
+    seen["pid"] = os.getpid()
+    seen["group"] = [c.key for c in ctxs]
+    for c in ctxs:
+        (c.run_dir / "env-seen.json").write_text(json.dumps(seen))
+
+
 def _loop(ctxs, n_steps: int, every: int, update):
     """Step every ctx in lockstep (as one vmapped program would), resuming from checkpoints."""
+    _record_env(ctxs)
     states = []
     for ctx in ctxs:
         latest = ctx.ckpt.latest()

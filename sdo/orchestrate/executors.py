@@ -176,11 +176,13 @@ def _ray_task(store_root: str, runs: list[dict], modules: list[str], sys_path: l
 
 def gpu_env(num_gpus: float) -> dict[str, str]:
     """Env vars of a task: JAX's memory fraction from the GPU share asked (0.9 of it, so 0.5 GPU ->
-    0.45), or JAX_PLATFORMS=cpu for CPU tasks (they would otherwise see every GPU)."""
+    0.45), or JAX_PLATFORMS=cpu for CPU tasks (they would otherwise see every GPU). GPU tasks get
+    JAX_PLATFORMS="" (auto-detect), so a driver started with JAX_PLATFORMS=cpu does not leak it."""
     env: dict[str, str] = {}
     if num_gpus <= 0:
         env["JAX_PLATFORMS"] = "cpu"
     else:
+        env["JAX_PLATFORMS"] = ""
         env["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 * min(num_gpus, 1.0):.3g}"
     for k in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
         if os.environ.get(k):

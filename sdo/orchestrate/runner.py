@@ -73,12 +73,7 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     else:
         raise EngineError(f"--executor: unknown executor '{executor}' (inprocess or ray)")
 
-    tracker = None
-    if tracking_uri:
-        from .tracking import Tracker
-
-        tracker = Tracker(tracking_uri, plan).start()  # DB + experiment exist before any worker starts
-    try:
+    try:  # refuse impossible resource requests before anything is written
         ex.start()
         if isinstance(ex, RayExecutor):
             need = [{"stage": sp.name, **sp.spec.model.resources.model_dump()} for sp in plan.stages.values()
@@ -87,6 +82,15 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     except ExecutorError:
         ex.shutdown()
         raise
+    tracker = None
+    if tracking_uri:
+        from .tracking import Tracker
+
+        try:
+            tracker = Tracker(tracking_uri, plan).start()  # DB + experiment exist before any task is submitted
+        except BaseException:
+            ex.shutdown()
+            raise
     st.root.mkdir(parents=True, exist_ok=True)
     st.clear_stop()
     if retry_failed:
