@@ -131,12 +131,25 @@ def code_version() -> str:
 _SORT_KEYS = ["stage", "kind", "condition", "seed", "run_key", "energy", "horizon", "metric", "step", "role"]
 
 
+def canonical_order(df: pd.DataFrame) -> pd.DataFrame:
+    """Rows in a canonical order (key columns first, then every other column), so the run store's row
+    order changes neither input hashes nor drawings."""
+    keys = [k for k in _SORT_KEYS if k in df.columns] + [c for c in df.columns if c not in _SORT_KEYS]
+    if not keys or df.empty:
+        return df.reset_index(drop=True)
+
+    def key(s: pd.Series) -> pd.Series:
+        num = pd.to_numeric(s, errors="coerce")
+        if num.notna().sum() == s.notna().sum():
+            return num
+        return s.astype(str)
+
+    return df.sort_values(keys, kind="stable", key=key, na_position="last").reset_index(drop=True)
+
+
 def _canon(obj: Any) -> Any:
     if isinstance(obj, pd.DataFrame):
-        df = obj.copy()
-        keys = [k for k in _SORT_KEYS if k in df.columns]
-        if keys:
-            df = df.sort_values(keys, kind="stable", key=lambda s: s.astype(str))
+        df = canonical_order(obj)
         return {"__df__": df.to_csv(index=False, float_format="%.17g")}
     if isinstance(obj, Mapping):
         return {str(k): _canon(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
@@ -316,7 +329,7 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
     val = _check_stage(runs, "validation", missing)
     if not val.empty:
         cols = ["stage", "condition", "seed", "eval_return", *F.SWEEP_PARAMS]
-        val_in = _coerce_seed(val[cols])
+        val_in = canonical_order(_coerce_seed(val[cols]))
         if not tables.lock:
             missing.append("lock: no locked configuration recorded; Fig. 3 drawn without the diamond")
         lock = dict(tables.lock) if tables.lock else None
@@ -335,7 +348,7 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
         if need:
             missing.append(f"spearman: missing column(s) {need}; Fig. 4 not built")
         else:
-            sp_in = sp.copy()
+            sp_in = canonical_order(sp.copy())
             artifacts.append(_figure_artifact(
                 "fig4_spearman", "Fig. 4 — energy vs prediction error",
                 "Spearman correlation of E_SDO, E_lat and E_ref with composite future-state error by "
@@ -346,13 +359,12 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
     # ---- Fig. 5: diagnostic
     diag = _check_stage(runs, "diagnostic", missing)
     if not diag.empty:
-        diag_in = _coerce_seed(diag[["stage", "condition", "seed", "eval_return"]])
+        diag_in = canonical_order(_coerce_seed(diag[["stage", "condition", "seed", "eval_return"]]))
         dcurves = None
         if curves is not None:
             dcurves = _stage_rows(curves.assign(kind=curves["stage"]), "diagnostic")
             dcurves = dcurves[dcurves["metric"] == "train/mimic_return"].drop(columns="kind")
-            if dcurves.empty:
-                dcurves = None
+            dcurves = None if dcurves.empty else canonical_order(dcurves)
         if dcurves is None:
             missing.append("diagnostic stage: no training-return curves; Fig. 5(a) left empty")
         for c in ("baseline", "ungated", "sdo"):
@@ -368,7 +380,7 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
     formal = _check_stage(runs, "formal", missing)
     paired: dict | None = None
     if not formal.empty:
-        formal_in = _coerce_seed(formal[["stage", "condition", "seed", "eval_return", "eval_episode_length"]])
+        formal_in = canonical_order(_coerce_seed(formal[["stage", "condition", "seed", "eval_return", "eval_episode_length"]]))
         conds = set(formal_in["condition"])
         for c in ("baseline", "sdo"):
             if c not in conds:
@@ -414,7 +426,7 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
     # ---- training curves per stage
     if curves is not None:
         for stage, g in curves.groupby("stage", sort=True):
-            g = g.copy()
+            g = canonical_order(g.copy())
             name = "curves_" + "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in str(stage))
             artifacts.append(_figure_artifact(
                 name, f"Training curves — {stage}",

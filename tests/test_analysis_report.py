@@ -1,0 +1,149 @@
+"""Report builder: full, empty and partial stores; manifest staleness; index page."""
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.report import StudyTables, build_report, inputs_hash
+from test_analysis_synth import synth_tables
+
+NB = 500  # bootstrap resamples in tests
+
+
+@pytest.fixture(scope="module")
+def full_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rep")
+    res = build_report(synth_tables(0), out, study="demo", provenance={"code_version": "deadbeef"}, n_boot=NB)
+    return out, res
+
+
+def test_full_report_outputs(full_report):
+    out, res = full_report
+    assert res.missing == []
+    for f in ("runs.csv", "paired.json", "provenance.json", "manifest.json", "index.html"):
+        assert (out / f).is_file(), f
+    for fig in ("fig3_validation", "fig4_spearman", "fig5_diagnostic", "fig6_paired", "curves_formal"):
+        assert (out / "figures" / f"{fig}.png").stat().st_size > 0
+        assert (out / "figures" / f"{fig}.pdf").stat().st_size > 0
+    for tab in ("table3_roles", "table4_settings", "table5_return", "table5_episode_length"):
+        assert (out / "tables" / f"{tab}.csv").is_file() and (out / "tables" / f"{tab}.md").is_file()
+    runs = pd.read_csv(out / "runs.csv")
+    for c in ("stage", "condition", "seed", "run_key", "status", "total_timesteps", "eval_return",
+              "eval_episode_length", "beta", "lambda_ref", "tau_energy", "tau_distance"):
+        assert c in runs.columns
+    assert len(runs) == len(synth_tables(0).runs)
+    paired = json.loads((out / "paired.json").read_text())
+    assert paired["available"] and paired["family"] == ["return", "episode_length"]
+    ret = paired["comparisons"]["return"]
+    assert ret["n"] == 5 and ret["seeds"] == [0, 1, 2, 3, 4]
+    p = sorted([paired["comparisons"][k]["t_pvalue"] for k in paired["family"]])
+    holm = sorted([paired["comparisons"][k]["t_pvalue_holm"] for k in paired["family"]])
+    assert holm[0] == pytest.approx(min(1, 2 * p[0]))
+    assert json.loads((out / "provenance.json").read_text()) == {"code_version": "deadbeef"}
+    page = (out / "index.html").read_text()
+    assert "<img src='figures/fig6_paired.png'" in page and "figures/fig6_paired.pdf" in page
+    assert "<table" in page and "Table 5" in page and "Nothing missing" in page
+    assert "/tmp" not in page  # relative links only
+
+
+def test_manifest_staleness(tmp_path):
+    st = synth_tables(0)
+    r1 = build_report(st, tmp_path, study="s", provenance={}, n_boot=NB)
+    assert "fig6_paired" in r1.built and not r1.skipped
+    man1 = json.loads((tmp_path / "manifest.json").read_text())
+    png = tmp_path / "figures" / "fig6_paired.png"
+    mtime = png.stat().st_mtime_ns
+    r2 = build_report(st, tmp_path, study="s", provenance={}, n_boot=NB)
+    assert r2.built == [] and set(r2.skipped) == set(r1.built)
+    assert png.stat().st_mtime_ns == mtime
+    # change one formal result: Fig. 6 and Table 5 are stale, Fig. 3/4 are not
+    runs = st.runs.copy()
+    i = runs.index[(runs.kind == "formal") & (runs.condition == "sdo") & (runs.seed == 2)][0]
+    runs.loc[i, "eval_return"] += 0.5
+    r3 = build_report(StudyTables(runs=runs, curves=st.curves, spearman=st.spearman, lock=st.lock,
+                                  roles=st.roles, settings=st.settings), tmp_path, study="s", provenance={}, n_boot=NB)
+    assert "fig6_paired" in r3.built and "table5_return" in r3.built
+    assert "fig3_validation" in r3.skipped and "fig4_spearman" in r3.skipped
+    man3 = json.loads((tmp_path / "manifest.json").read_text())
+    assert man3["artifacts"]["fig6_paired"]["inputs_sha256"] != man1["artifacts"]["fig6_paired"]["inputs_sha256"]
+    assert man3["artifacts"]["fig4_spearman"]["inputs_sha256"] == man1["artifacts"]["fig4_spearman"]["inputs_sha256"]
+    # row order of the store does not change hashes; a deleted output file is rebuilt
+    shuffled = runs.sample(frac=1.0, random_state=1)
+    (tmp_path / "figures" / "fig4_spearman.png").unlink()
+    r4 = build_report(StudyTables(runs=shuffled, curves=st.curves, spearman=st.spearman, lock=st.lock,
+                                  roles=st.roles, settings=st.settings), tmp_path, study="s", provenance={}, n_boot=NB)
+    assert r4.built == ["fig4_spearman"]
+    # force rebuilds everything
+    r5 = build_report(st, tmp_path, study="s", provenance={}, n_boot=NB, force=True)
+    assert set(r5.built) == set(r1.built)
+
+
+def test_inputs_hash_sensitivity():
+    df = pd.DataFrame({"seed": [0, 1], "x": [1.0, 2.0]})
+    assert inputs_hash(df) == inputs_hash(df.iloc[::-1])
+    assert inputs_hash(df) != inputs_hash(df.assign(x=[1.0, 2.0000001]))
+    assert inputs_hash(df, {"a": 1}) != inputs_hash(df, {"a": 2})
+
+
+def test_empty_store(tmp_path):
+    res = build_report(StudyTables(), tmp_path, study="empty", provenance={}, n_boot=NB)
+    text = " | ".join(res.missing)
+    for want in ("no runs", "validation stage", "diagnostic stage", "formal stage", "spearman", "roles", "settings"):
+        assert want in text, want
+    assert res.built == []
+    assert json.loads((tmp_path / "paired.json").read_text())["available"] is False
+    page = (tmp_path / "index.html").read_text()
+    assert "Missing or incomplete" in page and "formal stage: no runs recorded" in page
+    assert pd.read_csv(tmp_path / "runs.csv").empty
+
+
+def test_partial_store(tmp_path):
+    st = synth_tables(0)
+    runs = st.runs.copy()
+    runs = runs[runs.kind != "diagnostic"]  # a missing stage
+    sel = (runs.kind == "formal") & (runs.condition == "sdo") & (runs.seed == 4)
+    runs.loc[sel, "status"] = "running"  # half-finished
+    runs.loc[sel, "eval_return"] = np.nan
+    sel3 = (runs.kind == "formal") & (runs.condition == "sdo") & (runs.seed == 3)
+    runs.loc[sel3, "status"] = "failed"
+    tables = StudyTables(runs=runs, curves=st.curves, spearman=None, lock=None, roles=st.roles, settings=st.settings)
+    res = build_report(tables, tmp_path, study="partial", provenance={}, n_boot=NB)
+    text = " | ".join(res.missing)
+    assert "diagnostic stage: no runs recorded" in text
+    assert "formal stage: 2 of 10 runs not finished" in text and "formal/sdo/seed=4 (running)" in text
+    assert "formal/sdo/seed=3 (failed)" in text
+    assert "seed 4 has a finished baseline run but no finished sdo run" in text
+    assert "lock:" in text and "spearman" in text
+    assert "fig6_paired" in res.built and "fig3_validation" in res.built
+    assert "fig5_diagnostic" not in res.built and "fig4_spearman" not in res.built
+    paired = json.loads((tmp_path / "paired.json").read_text())
+    assert paired["comparisons"]["return"]["n"] == 3
+    page = (tmp_path / "index.html").read_text()
+    assert "seed=4 (running)" in page
+    # a later, complete store: the missing figures appear, stale Fig. 6 is rebuilt
+    res2 = build_report(st, tmp_path, study="partial", provenance={}, n_boot=NB)
+    assert {"fig5_diagnostic", "fig4_spearman", "fig6_paired"} <= set(res2.built)
+    assert res2.missing == []
+
+
+def test_report_drops_outputs_of_vanished_artifacts(tmp_path):
+    st = synth_tables(0)
+    build_report(st, tmp_path, study="s", provenance={}, n_boot=NB)
+    assert (tmp_path / "figures" / "fig4_spearman.png").exists()
+    st2 = StudyTables(runs=st.runs, curves=st.curves, spearman=None, lock=st.lock, roles=st.roles, settings=st.settings)
+    build_report(st2, tmp_path, study="s", provenance={}, n_boot=NB)
+    assert not (tmp_path / "figures" / "fig4_spearman.png").exists()
+
+
+def test_from_dir_roundtrip(tmp_path):
+    st = synth_tables(0)
+    st.runs.to_csv(tmp_path / "runs.csv", index=False)
+    st.spearman.to_csv(tmp_path / "spearman.csv", index=False)
+    (tmp_path / "lock.json").write_text(json.dumps(st.lock))
+    t = StudyTables.from_dir(tmp_path)
+    assert t.curves is None and t.roles is None and t.lock == st.lock
+    assert len(t.runs) == len(st.runs)
+    (tmp_path / "settings.json").write_text("{bad")
+    with pytest.raises(ValueError, match="settings.json: invalid JSON"):
+        StudyTables.from_dir(tmp_path)
