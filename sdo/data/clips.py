@@ -111,7 +111,7 @@ def parse_clip(obj: object, source: str, name: str, collection: str) -> RawClip:
         raise ClipError(f"{source}: frame {bad[0]} has a non-finite value (NaN or inf)")
     nonpos = np.flatnonzero(frames[:-1, 0] <= 0)
     if nonpos.size:
-        raise ClipError(f"{source}: frame {nonpos[0]} has duration {frames[nonpos[0], 0]!r}; "
+        raise ClipError(f"{source}: frame {nonpos[0]} has duration {float(frames[nonpos[0], 0])!r}; "
                         "frame durations must be positive (time must increase)")
     if frames[-1, 0] < 0:
         raise ClipError(f"{source}: frame {len(frames) - 1} has a negative duration")
