@@ -31,9 +31,7 @@ def test_twenty_clips_two_collections(clips):
 
 def _quat_err(a, b):
     """Rotation angle between unit quaternions (w,x,y,z), sign-free."""
-    a = a / np.linalg.norm(a, axis=-1, keepdims=True)
-    b = b / np.linalg.norm(b, axis=-1, keepdims=True)
-    return 2 * np.arccos(np.clip(np.abs(np.sum(a * b, axis=-1)), 0, 1))
+    return float((wxyz_to_rot(a) * wxyz_to_rot(b).inv()).magnitude())
 
 
 def test_hinges_round_trip_to_clip_quaternions(clips, model):
@@ -63,8 +61,8 @@ def test_hinges_round_trip_to_clip_quaternions(clips, model):
                 worst = max(worst, float(_quat_err(local_yup, want)))
             root_yup = rot_to_wxyz(rc.inv() * wxyz_to_rot(d.xquat[model.body("root").id]) * rc)
             worst = max(worst, float(_quat_err(root_yup, clip.frames[t, 4:8])))
-    # measured max error: about 1e-7 rad (float64 arccos near 1 limits the resolution)
-    assert worst < 1e-6, worst
+    # measured max error over all 20 clips, every source frame: 1.1e-15 rad
+    assert worst < 1e-9, worst
 
 
 def test_euler_split_inverse(clips):
