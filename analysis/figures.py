@@ -156,7 +156,7 @@ def fig_spearman(spearman: pd.DataFrame) -> Figure:
         ax.plot(h, g["rho"].to_numpy(float), marker="o", color=color, label=ENERGY_LABELS.get(e, e))
         if {"ci_low", "ci_high"} <= set(g.columns) and g[["ci_low", "ci_high"]].notna().all().all():
             ax.fill_between(h, g["ci_low"].to_numpy(float), g["ci_high"].to_numpy(float), color=color, alpha=0.18,
-                            label=f"95% CI ({ENERGY_LABELS.get(e, e)})" if i == 0 else None)
+                            label="shaded: 95% CI" if i == 0 else None)
     hs = sorted(spearman["horizon"].unique())
     ax.set_xticks(hs)
     ax.axhline(0.0, color="black", lw=0.7)

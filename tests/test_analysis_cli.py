@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -37,6 +38,16 @@ def test_paired_json(csv_file):
     assert d["t_pvalue"] == pytest.approx(0.0366, abs=5e-5)
     assert d["wilcoxon_pvalue"] == pytest.approx(0.0625)
     assert d["seeds"] == ["0", "1", "2", "3", "4"]
+
+
+def test_console_script(csv_file):
+    exe = Path(sys.executable).with_name("sdo-report")
+    if not exe.exists():
+        pytest.skip("sdo-report console script not installed in this environment")
+    r = subprocess.run([str(exe), "paired", str(csv_file), "--json", "--n-boot", "200"], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["n_positive"] == 5
 
 
 def test_paired_table_and_columns(csv_file, tmp_path):
