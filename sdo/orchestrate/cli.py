@@ -44,6 +44,8 @@ def _parser(cmd: str) -> argparse.ArgumentParser:
         p.add_argument("--tracking-uri", default="sqlite:///mlflow.db", help="MLflow tracking URI")
     if cmd == "run":
         p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
+        p.add_argument("--sync-every", type=float, default=10.0, metavar="S",
+                       help="seconds between MLflow metric syncs of running runs (default 10)")
     return p
 
 
@@ -91,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         res = run_study(args.spec, overrides=args.overrides, store=args.store, executor=args.executor,
                         ray_address=args.ray_address, tracking_uri=None if args.no_mlflow else args.tracking_uri,
                         only=args.only, stages_modules=args.stages_module, retry_failed=args.retry_failed,
-                        handle_sigint=True)
+                        handle_sigint=True, sync_every=args.sync_every)
         return res.exit_code
     except (SpecError, RegistryError, ExecutorError, EngineError) as e:
         return _refuse(str(e))

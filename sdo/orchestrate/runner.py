@@ -88,6 +88,11 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
 
         try:
             tracker = Tracker(tracking_uri, plan).start()  # DB + experiment exist before any task is submitted
+        except Exception as e:  # noqa: BLE001
+            ex.shutdown()
+            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise EngineError(f"MLflow at {tracking_uri} is not usable ({first}); run with --no-mlflow "
+                              f"and `sdo-run sync {spec_path}` later") from None
         except BaseException:
             ex.shutdown()
             raise
@@ -116,15 +121,21 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
         old_handler = signal.signal(signal.SIGINT, on_sigint)
 
     attempted: dict[str, int] = {}
+    sync_error: list[str] = []
     last_sync = [time.monotonic()]
     by_key: dict = {}
 
     def sync(keys) -> None:
-        if tracker is None:
+        if tracker is None or sync_error:
             return
-        for k in keys:
-            if k in by_key:
-                tracker.sync_run(by_key[k])
+        try:
+            for k in keys:
+                if k in by_key:
+                    tracker.sync_run(by_key[k])
+        except Exception as e:  # noqa: BLE001 - MLflow down: keep running, the store has everything
+            sync_error.append(f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
+            reporter.message(f"MLflow sync failed ({sync_error[0]}); continuing without it. "
+                             f"Later: sdo-run sync {spec_path}")
 
     def on_progress(ctx, done, total, info):
         r = by_key.get(ctx.key)
@@ -152,7 +163,10 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
 
     reporter.begin(plan)
     if tracker is not None:
-        tracker.sync_plan(plan)  # catch up on anything produced elsewhere (e.g. a GPU machine)
+        try:
+            tracker.sync_plan(plan)  # catch up on anything produced elsewhere (e.g. a GPU machine)
+        except Exception as e:  # noqa: BLE001
+            sync_error.append(f"{type(e).__name__}: {e}")
     try:
         if isinstance(ex, InProcessExecutor):
             while not stop.is_set():
@@ -218,9 +232,14 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
         ex.shutdown()
         st.clear_stop()
     plan = make_plan(study, st, only=only)
-    if tracker is not None:
-        tracker.sync_plan(plan)
+    if tracker is not None and not sync_error:
+        try:
+            tracker.sync_plan(plan)
+        except Exception as e:  # noqa: BLE001
+            sync_error.append(f"{type(e).__name__}: {e}")
     print_summary(plan, stream)
+    if sync_error:
+        stream.write(f"MLflow was not fully synced ({sync_error[0]}): run `sdo-run sync {spec_path}`\n")
     failed = [r.key for r in plan.runs if r.status in ("failed", "blocked") and r.key]
     stuck = [sp.name for sp in plan.stages.values() if sp.status not in ("done", "frozen")]
     interrupted = stop.is_set()
