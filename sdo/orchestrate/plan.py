@@ -247,6 +247,10 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
               only: str | None = None) -> Plan:
     store = store if isinstance(store, RunStore) else RunStore(store)
     cv = code_version_override or code_version()
+    if only and only not in study.stages:
+        from .spec import SpecError
+
+        raise SpecError(study.file, "--only", f"unknown stage '{only}'")
     names = study.upstream(only) if only else list(study.stages)
     stages: dict[str, StagePlan] = {}
     art_hash: dict[Path, str] = {}

@@ -59,9 +59,9 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     stream = stream or sys.stdout
     study = load_study(spec_path, overrides)
     st = RunStore(store)
-    plan = make_plan(study, st, only=only)
     if only and only not in study.stages:
         raise SpecError(spec_path, "--only", f"unknown stage '{only}'")
+    plan = make_plan(study, st, only=only)
     modules = stage_modules(stages_modules)
     _check_registry(plan, modules)
     if executor == "auto":
@@ -258,4 +258,9 @@ def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite://
 
     study = load_study(spec_path, overrides)
     plan = make_plan(study, RunStore(store), only=only)
-    return Tracker(tracking_uri, plan).start().sync_plan(plan)
+    try:
+        tracker = Tracker(tracking_uri, plan).start()
+    except Exception as e:  # noqa: BLE001
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise EngineError(f"MLflow at {tracking_uri} is not usable ({first})") from None
+    return tracker.sync_plan(plan)
