@@ -1,0 +1,159 @@
+"""Read a study's results out of the run store into ``analysis.report.StudyTables``.
+
+``sdo-report SPEC`` plans the study (no execution) to learn which run key belongs to which
+stage / condition / seed, then reads each run's ``results.json``, ``metrics.jsonl`` and artifacts.
+``sdo-report --experiment NAME`` asks MLflow which run keys belong to the experiment and reads the
+same store. Nothing here imports JAX.
+"""
+from __future__ import annotations
+
+import importlib.metadata as md
+import json
+import platform
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from .plan import code_version as _code_version
+from .plan import git_sha, make_plan
+from .spec import load_study
+from .store import RunStore
+
+SWEPT = ("beta", "lambda_ref", "tau_energy", "tau_distance")
+PACKAGES = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "numpy", "scipy", "pandas",
+            "matplotlib", "mlflow", "ray", "pydantic")
+
+
+def _versions() -> dict[str, str | None]:
+    out = {}
+    for p in PACKAGES:
+        try:
+            out[p] = md.version(p)
+        except md.PackageNotFoundError:
+            out[p] = None
+    return out
+
+
+def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
+    rows, curves, extra = [], [], {"devices": set(), "calibration": None}
+    for sp in plan.stages.values():
+        for r in sp.runs:
+            if sp.kind == "calibration" and r.key and store.run(r.key).state() == "done":
+                extra["calibration"] = store.run(r.key)
+            if sp.kind not in ("validation", "diagnostic", "formal"):
+                continue
+            row: dict[str, Any] = {"stage": r.stage, "kind": r.kind, "condition": r.condition, "seed": r.seed,
+                                   "run_key": r.key, "status": r.status, "round": r.round}
+            sdo = (r.config or {}).get("sdo", {})
+            for k in SWEPT:
+                row[k] = r.params.get(k, sdo.get(k))
+            row["ungated"] = bool(sdo.get("ungated", False)) or r.condition == "ungated"
+            if r.condition == "baseline":
+                row["beta"] = 0.0
+            res = store.run(r.key).results() if r.key else None
+            if res:
+                for k in ("total_timesteps", "eval_return", "eval_episode_length", "eval_episodes",
+                          "train_mimic_return_final", "wall_s", "sps", "device"):
+                    if k in res:
+                        row[k] = res[k]
+                if res.get("device"):
+                    extra["devices"].add(str(res["device"]))
+            rows.append(row)
+            if r.key:
+                for m in store.run(r.key).read_metrics():
+                    step = m.get("step")
+                    for name, v in m.items():
+                        if name.startswith("train/") and isinstance(v, (int, float)):
+                            curves.append({"run_key": r.key, "stage": r.stage, "condition": r.condition,
+                                           "seed": r.seed, "step": step, "metric": name, "value": float(v)})
+    return rows, curves, extra
+
+
+def _settings(plan) -> dict | None:
+    for sp in plan.stages.values():
+        if sp.kind == "formal" and sp.runs:
+            cfg = next((r.config for r in sp.runs if r.config), None)
+            if not cfg:
+                continue
+            sdo = dict(cfg.get("sdo", {}))
+            if sp.runs and sp.runs[-1].params:
+                sdo.update({k: v for k, v in sp.runs[-1].params.items() if k in SWEPT})
+            for r in sp.runs:
+                if r.condition == "sdo" and r.config:
+                    sdo.update({k: r.config.get("sdo", {}).get(k) for k in SWEPT})
+                    break
+            return {"ppo": cfg.get("ppo", {}), "sdo": sdo, "env": cfg.get("env", {}), "eval": cfg.get("eval", {})}
+    return None
+
+
+def _lock(plan) -> dict | None:
+    for sp in plan.stages.values():
+        if sp.kind == "validation" and sp.lock:
+            return dict(sp.lock.get("locked", {}))
+    return None
+
+
+def collect_study(spec_path: str | None = None, store: str | None = None, experiment: str | None = None):
+    """Return ``(StudyTables, study_name, provenance)`` for a spec (or an MLflow experiment)."""
+    from analysis.report import StudyTables
+
+    rs = RunStore(store or "runs")
+    if spec_path is None:
+        return _collect_experiment(experiment, rs)
+    study = load_study(spec_path)
+    plan = make_plan(study, rs)
+    rows, curves, extra = _run_rows(plan, rs)
+    spearman = roles = None
+    cal = extra["calibration"]
+    if cal is not None:
+        for name in ("spearman.csv", "roles.csv"):
+            p = cal.artifacts_dir / name
+            if p.is_file():
+                df = pd.read_csv(p)
+                spearman = df if name == "spearman.csv" else spearman
+                roles = df if name == "roles.csv" else roles
+    tables = StudyTables(
+        runs=pd.DataFrame(rows) if rows else None,
+        curves=pd.DataFrame(curves) if curves else None,
+        spearman=spearman, lock=_lock(plan), roles=roles, settings=_settings(plan))
+    provenance = {
+        "study": study.name, "spec": str(spec_path), "spec_hash": study.spec_hash(),
+        "code_version": plan.code_version, "git_sha": git_sha(), "packages": _versions(),
+        "python": platform.python_version(), "host": platform.node(),
+        "devices": sorted(extra["devices"]) or ["unknown"], "store": str(rs.root),
+        "runs": {k: v for k, v in plan.counts().items()},
+    }
+    return tables, study.name, provenance
+
+
+def _collect_experiment(experiment: str, rs: RunStore):
+    """Read the run keys an MLflow experiment holds, then the same store."""
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    from analysis.report import StudyTables
+
+    client = MlflowClient()
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        raise ValueError(f"no MLflow experiment named {experiment!r} at {mlflow.get_tracking_uri()}")
+    runs = client.search_runs([exp.experiment_id], filter_string="tags.`sdo.role` = 'run'", max_results=50000)
+    rows, curves = [], []
+    for run in runs:
+        t = run.data.tags
+        if t.get("sdo.kind") not in ("validation", "diagnostic", "formal"):
+            continue
+        key = t.get("sdo.run_key")
+        res = rs.run(key).results() or {}
+        row = {"stage": t.get("sdo.stage"), "kind": t.get("sdo.kind"), "condition": t.get("sdo.condition"),
+               "seed": int(t.get("sdo.seed", -1)), "run_key": key, "status": t.get("sdo.status", "unknown")}
+        for k in ("total_timesteps", "eval_return", "eval_episode_length"):
+            row[k] = res.get(k, run.data.metrics.get(k))
+        cfg = rs.run(key).config() or {}
+        for k in SWEPT:
+            row[k] = (cfg.get("sdo") or {}).get(k)
+        rows.append(row)
+    tables = StudyTables(runs=pd.DataFrame(rows) if rows else None, curves=pd.DataFrame(curves) if curves else None)
+    return tables, experiment, {"experiment": experiment, "tracking_uri": mlflow.get_tracking_uri(),
+                                "code_version": _code_version(), "packages": _versions()}
