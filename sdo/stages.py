@@ -175,3 +175,175 @@ def run_calibration(ctx: RunContext) -> dict:
 
 def prior_filename(name: str) -> str:
     return "prior_" + name.replace("/", "__") + ".npz"
+
+
+# ------------------------------------------------------------------------------------------ control
+SWEPT = ("beta", "lambda_ref", "tau_energy", "tau_distance")
+_ENVS: dict[tuple, Any] = {}
+
+
+def _prior_arrays(ctx: RunContext, ds, name: str):
+    from sdo.control.env import PriorArrays
+    from sdo.prior.build import load_prior
+
+    pr = load_prior(_artifact(ctx.inputs["calibration"], prior_filename(name)), ds.layout)
+    return PriorArrays(pr.target_qpos, pr.target_qvel, pr.E_lat, pr.E_ref, pr.valid, pr.s_q, pr.s_qd)
+
+
+def control_env(ctx: RunContext, role: str):
+    """The imitation env (and its PPO trainer) for a control run; cached so that runs and stages
+    that share references and settings share one compiled program."""
+    from sdo.control.env import ImitationEnv
+    from sdo.control.ppo import make_train
+
+    ds = load_dataset(ctx)
+    cfg = ctx.cfg
+    refs = list(cfg.env.references or ds.roles.get(role, ()))
+    if not refs:
+        raise RunFailed(f"no reference trajectories: env.references is empty and the dataset role {role!r} is empty")
+    unknown = [r for r in refs if r not in ds.trajectories]
+    if unknown:
+        raise RunFailed(f"env.references: {unknown} not in the dataset")
+    cal = _artifact(ctx.inputs["calibration"], "calibration.npz")
+    key = (ds.sha256(), tuple(refs), cfg.env.model_dump_json(), cfg.ppo.model_dump_json(), str(cal.resolve()),
+           (cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot))
+    if key not in _ENVS:
+        priors = [_prior_arrays(ctx, ds, r) for r in refs]
+        env = ImitationEnv(cfg.env, ds.model_xml, ds.layout, [ds.trajectories[r] for r in refs], priors,
+                           distance_weights=(cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot))
+        _ENVS.clear()  # one env at a time per process keeps memory flat
+        _ENVS[key] = (env, make_train(cfg.ppo, env), refs)
+    return _ENVS[key]
+
+
+def sdo_params_for(ctx: RunContext):
+    """Eq. 20's parameters of a run: the stage's (locked) SDO values, the swept cell, the condition."""
+    from sdo.control.env import SDOParams
+
+    vals = ctx.cfg.sdo.model_dump()
+    vals.update({k: float(v) for k, v in (ctx.params or {}).items() if k in SWEPT})
+    if ctx.condition == "baseline":
+        vals["beta"] = 0.0  # Eq. 6 with r_SDO = 0: the baseline's reward exactly
+    vals["ungated"] = ctx.condition == "ungated" or bool(vals.get("ungated", False))
+    from sdo.config import SDOConfig
+
+    return SDOParams.from_config(SDOConfig(**vals)), vals
+
+
+def _device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
+
+
+def _control_group(ctxs: list[RunContext], role: str) -> list:
+    """Train the runs of one group as one vmapped PPO program, then evaluate each (Sec. 4.4)."""
+    # runs resume together only from the same checkpoint step; otherwise each step-set is its own group
+    steps = [(c.ckpt.latest_step() or 0) for c in ctxs]
+    if len(set(steps)) > 1:
+        out: dict[int, Any] = {}
+        for s in sorted(set(steps)):
+            idx = [i for i, x in enumerate(steps) if x == s]
+            for i, r in zip(idx, _control_group([ctxs[i] for i in idx], role)):
+                out[i] = r
+        return [out[i] for i in range(len(ctxs))]
+
+    import time
+
+    import jax
+    import jax.numpy as jnp
+
+    from sdo.control.env import SDOParams
+    from sdo.control.evaluate import evaluate
+    from sdo.control.ppo import policy_from_runner, restore_runner, serialize_runner, train_many
+
+    t_start = time.perf_counter()
+    c0 = ctxs[0]
+    for c in ctxs[1:]:
+        for f in ("ppo", "env", "eval"):
+            if getattr(c.cfg, f) != getattr(c0.cfg, f):
+                raise RunFailed(f"runs grouped into one task differ in {f!r} settings")
+    env, trainer, refs = control_env(c0, role)
+    ppo = c0.cfg.ppo
+    sdo_list, sdo_vals = zip(*[sdo_params_for(c) for c in ctxs])
+    sdo = SDOParams.stack(list(sdo_list))
+    rngs = jnp.stack([jax.random.PRNGKey(c.seed) for c in ctxs])
+
+    runner = None
+    if steps[0] > 0:
+        template = jax.eval_shape(lambda k: trainer.init(k, env.params), rngs[0])
+        singles = [restore_runner(template, c.ckpt.latest()[1]) for c in ctxs]
+        runner = jax.tree.map(lambda *xs: jnp.stack(xs), *singles)
+    total = ppo.num_updates
+
+    def checkpoint_fn(update, r):
+        for i, c in enumerate(ctxs):
+            c.ckpt.save(update, serialize_runner(jax.tree.map(lambda x: x[i], r)))
+            c.progress(update, total)
+        if any(c.should_stop() for c in ctxs):
+            raise Interrupted()
+
+    def metrics_fn(i, update, row):
+        ctxs[i].log_metrics(update, row)
+
+    res = train_many(ppo, env, rngs, sdo, runner=runner, trainer=trainer,
+                     checkpoint_fn=checkpoint_fn, metrics_fn=metrics_fn)
+    results: list = []
+    device = _device()
+    for i, c in enumerate(ctxs):
+        if res.failures[i] is not None:
+            results.append(RunFailed(res.failures[i]))
+            continue
+        actor, stats = policy_from_runner(res.runner, i)
+        ev = evaluate(actor, stats, env, env_params=env.params, seed=c.seed, activation=ppo.activation,
+                      normalize=ppo.normalize_obs, eval_cfg=c.cfg.eval)
+        if not all(math.isfinite(v) for v in ev.values()):
+            results.append(RunFailed(f"evaluation produced non-finite values: {ev}"))
+            continue
+        c.write_artifact("policy.msgpack", serialize_runner(jax.tree.map(lambda x: x[i], res.runner)))
+        last = res.metrics[i][-1] if res.metrics[i] else {}
+        out = dict(ev)
+        out.update(total_timesteps=int(total * ppo.num_envs * ppo.num_steps), updates=int(total),
+                   references=refs, sdo=sdo_vals[i], device=device, group_size=len(ctxs),
+                   sps_aggregate=float(res.sps), compile_s=float(res.compile_s),
+                   wall_s=float(time.perf_counter() - t_start),
+                   train_mimic_return_final=last.get("train/mimic_return"),
+                   train_episode_length_final=last.get("train/episode_length"),
+                   train_sdo_bonus_final=last.get("train/sdo_bonus"))
+        results.append(out)
+    # a picture of one rollout beside its reference, for a person to look at (formal stage, first seed)
+    if c0.kind == "formal":
+        _rollout_pictures(ctxs, res, env, ppo, results)
+    return results
+
+
+def _rollout_pictures(ctxs, res, env, ppo, results) -> None:
+    from sdo.control.ppo import policy_from_runner
+    from sdo.control.rollout_plot import plot_rollout, rollout
+
+    first_seed = min(c.seed for c in ctxs)
+    for i, c in enumerate(ctxs):
+        if c.seed != first_seed or isinstance(results[i], Exception):
+            continue
+        actor, stats = policy_from_runner(res.runner, i)
+        ro = rollout(actor, stats, env, activation=ppo.activation, normalize=ppo.normalize_obs)
+        _write_file_artifact(c, "rollout.png", lambda p: plot_rollout(ro, p, env.layout.joint_names), log=True)
+
+
+@register_stage("validation", grouped=True)
+def run_validation(ctxs: list[RunContext]) -> list:
+    """Sec. 4.3's sweep cells on the validation subset (the engine selects and locks)."""
+    return _control_group(ctxs, "validation")
+
+
+@register_stage("diagnostic", grouped=True)
+def run_diagnostic(ctxs: list[RunContext]) -> list:
+    """Sec. 4.6: baseline / ungated (Eq. 22) / sdo (Eq. 20) on the formal reference."""
+    return _control_group(ctxs, "formal")
+
+
+@register_stage("formal", grouped=True)
+def run_formal(ctxs: list[RunContext]) -> list:
+    """Sec. 4.4 / 5.3: paired seeds, baseline vs sdo on the formal reference."""
+    return _control_group(ctxs, "formal")

@@ -430,9 +430,19 @@ class _Loader:
             if not isinstance(study, str) or not study.strip():
                 raise SpecError(path, "study", "Input should be a non-empty string")
             self.study = study
+        includes = data.pop("include", [])
+        if not isinstance(includes, list) or not all(isinstance(x, str) for x in includes):
+            raise SpecError(path, "include", "Input should be a list of spec file paths")
         self.stack.append(path)
         try:
             specs = self._stages_of(path, data)
+            # `include:` pulls other spec files' stages into the study without making them inputs
+            # (they run too, but do not enter this file's run identities)
+            for i, inc in enumerate(includes):
+                q = Path(inc) if Path(inc).is_absolute() else (path.parent / inc)
+                if not q.is_file():
+                    raise SpecError(path, f"include[{i}]", f"file not found: {inc}")
+                self.load_file(q, top=False)
         finally:
             self.stack.pop()
         self.files[path] = specs
@@ -440,7 +450,7 @@ class _Loader:
 
     def _stages_of(self, path: Path, data: dict) -> list[StageSpec]:
         if "stages" in data:
-            extra = sorted(set(data) - {"study", "stages"})
+            extra = sorted(set(data) - {"study", "stages", "include"})
             if extra:
                 raise SpecError(path, extra[0], "Extra inputs are not permitted (a file with 'stages' holds only 'study' and 'stages')")
             raws = data["stages"]
@@ -448,7 +458,7 @@ class _Loader:
                 raise SpecError(path, "stages", "Input should be a non-empty list of stages")
             items = [(i, r) for i, r in enumerate(raws)]
         elif "kind" in data:
-            items = [(None, {k: v for k, v in data.items() if k != "study"})]
+            items = [(None, {k: v for k, v in data.items() if k not in ("study", "include")})]
         else:
             raise SpecError(path, "", "a spec needs 'kind' (one stage) or 'stages' (a list of stages)")
         specs = []
