@@ -6,6 +6,7 @@ import numpy as np
 
 TINY_XML = """
 <mujoco model="tiny_walker">
+  <compiler angle="radian"/>
   <option timestep="0.002"/>
   <default>
     <joint damping="1" armature="0.01" limited="true" range="-1.5 1.5"/>
@@ -58,13 +59,36 @@ def tiny_layout():
     )
 
 
-def tiny_qpos(T=120, phase=0.0, yaw_rate=0.3):
+def tiny_xml(gravity: bool = True, damping: float = 1.0) -> str:
+    """The tiny walker; ``gravity=False`` floats it and a large ``damping`` makes the legs stop
+    unless driven (with :func:`ramp_qpos`, an easy tracking task for PPO tests)."""
+    xml = TINY_XML.replace('damping="1"', f'damping="{damping}"')
+    if not gravity:
+        xml = xml.replace('<option timestep="0.002"/>', '<option timestep="0.002" gravity="0 0 0"/>')
+    return xml
+
+
+def ramp_qpos(T=150):
+    """Static floating torso; hips and knees turn at a constant 1 rad/s, the legs in opposite senses
+    (so the reaction torques on the floating torso cancel)."""
+    t = np.arange(T) / 100.0
+    q = np.zeros((T, 11))
+    q[:, 2] = 0.72
+    q[:, 3] = 1.0
+    q[:, 7] = -0.7 + t
+    q[:, 9] = 0.7 - t
+    q[:, 8] = -0.2 - t
+    q[:, 10] = -1.7 + t
+    return q
+
+
+def tiny_qpos(T=120, phase=0.0, yaw_rate=0.3, speed=0.5):
     """A walking-like kinematic trajectory at 100 Hz: forward drift, slow turn, swinging legs."""
     t = np.arange(T) / 100.0
     q = np.zeros((T, 11))
     yaw = yaw_rate * t
-    q[:, 0] = 0.5 * t * np.cos(yaw) + 1.0
-    q[:, 1] = 0.5 * t * np.sin(yaw) - 2.0
+    q[:, 0] = speed * t * np.cos(yaw) + 1.0
+    q[:, 1] = speed * t * np.sin(yaw) - 2.0
     q[:, 2] = 0.72 + 0.01 * np.sin(2 * np.pi * 2 * t + phase)
     q[:, 3] = np.cos(yaw / 2)
     q[:, 6] = np.sin(yaw / 2)

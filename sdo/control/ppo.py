@@ -345,8 +345,8 @@ class TrainResult:
     runner: RunnerState  # batched over runs (leading axis N)
     metrics: list[list[dict]]  # per run, per update
     failures: list[str | None]  # per run: None or the reason it failed
-    compile_s: float
-    sps: float  # aggregate env steps/s over all runs (excluding the first, compiling chunk)
+    compile_s: float  # ahead-of-time compile time of the chunk program(s) in this call
+    sps: float  # aggregate env steps/s over all runs (execution only)
 
 
 def _finite_tree(tree) -> jax.Array:
@@ -383,21 +383,20 @@ def train_many(cfg: PPOConfig, env: ImitationEnv, rngs: jax.Array, sdo: SDOParam
     nan_eps = np.zeros(n_runs)
     compile_s = 0.0
     steps_timed, time_timed = 0, 0.0
-    first = True
     while done_updates < total:
         n = min(cfg.checkpoint_every, total - done_updates)
-        f = trainer.compiled_chunk(n, True)
+        key = ("aot", n, n_runs)
+        if key not in trainer._chunks:  # ahead-of-time compile, so that compile time is measured apart
+            t0 = time.perf_counter()
+            trainer._chunks[key] = trainer.compiled_chunk(n, True).lower(runner, sdo, p).compile()
+            compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
-        runner, m = f(runner, sdo, p)
+        runner, m = trainer._chunks[key](runner, sdo, p)
         m = jax.device_get(m)
         dt = time.perf_counter() - t0
         steps = n_runs * n * cfg.num_envs * cfg.num_steps
-        if first:
-            compile_s = dt
-            first = False
-        else:
-            steps_timed += steps
-            time_timed += dt
+        steps_timed += steps
+        time_timed += dt
         sps = steps / dt
         finite = np.asarray(_finite_tree(runner.params))
         for i in range(n_runs):
