@@ -42,7 +42,7 @@ stages:
     eval: &eval {num_envs: 8, steps: 200}
     grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [0.5, 1.0]}
     seeds: [0, 1, 2]
-    lock_file: ../runs/locks/quickstart-validation.json
+    lock_file: "store:locks/validation.json"   # the lock belongs to this run store
     resources: {group_size: 6}
 
   - kind: diagnostic

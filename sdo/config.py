@@ -87,6 +87,9 @@ class PredictorConfig(Strict):
     refine_hidden: int = 1024
     time_dim: int = 256
     dropout: float = 0.0
+    # express each window relative to its last history frame's root x, y (translation invariance in
+    # the ground plane; see sdo.model.windows.anchor_windows). The predicted target gets it added back.
+    anchor_xy: bool = True
 
 
 class PredictorTrainConfig(Strict):
@@ -108,6 +111,12 @@ class CalibrationConfig(Strict):
     horizons: list[int] = Field(default_factory=lambda: [1, 5, 15, 30])  # Sec. 4.5
     bootstrap_resamples: int = 1000
     bootstrap_seed: int = 0
+    # Floors on the expert state scales s_q, s_qd (Eqs. 15-16). A degree of freedom that barely moves
+    # in the calibration clips (root height in walking: std ~1 cm) would otherwise turn millimetre
+    # errors into distances of hundreds, and the agreement gate exp(-d/tau) would be 0 everywhere.
+    # Units: metres / radians for qpos, m/s / rad/s for qvel. 0 disables the floor.
+    scale_floor_q: float = 0.05
+    scale_floor_qd: float = 0.5
 
 
 # -------------------------------------------------------------------------------------------- control

@@ -84,14 +84,15 @@ def run_dataset(ctx: RunContext) -> dict:
 def run_pretrain(ctx: RunContext) -> dict:
     """Two-stage predictor pretraining (Eqs. 7-8) on the pretraining role's windows."""
     from sdo.model.train import PredictorBundle, param_count, train_predictor
-    from sdo.model.windows import clip_states, make_windows, split_windows, state_stats, window_counts
+    from sdo.model.windows import anchor_of, clip_states, make_windows, split_windows, window_counts, window_state_stats
 
     ds = load_dataset(ctx)
     mcfg, tcfg = ctx.cfg.model, ctx.cfg.train
     clips = ds.role("pretrain")
     states = [clip_states(t, t.name) for t in clips]
-    mean, std = state_stats(states)
-    H, Y = make_windows(states, mcfg.n_hist, mcfg.n_fut, mean, std)
+    anchor = anchor_of(mcfg)
+    mean, std = window_state_stats(states, mcfg.n_hist, mcfg.n_fut, anchor)
+    H, Y = make_windows(states, mcfg.n_hist, mcfg.n_fut, mean, std, anchor=anchor)
     counts = window_counts(states, mcfg.n_hist, mcfg.n_fut)
     tr, ho = split_windows(counts, tcfg.heldout_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut)
     if len(tr) == 0:

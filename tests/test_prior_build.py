@@ -37,9 +37,15 @@ def test_prior_contents(setup):
     # entry t is the first refined frame from history t-3..t-1, de-normalised
     t = 10
     x = np.concatenate([qpos, qvel], 1)
-    H = normalise(x[t - 3:t], bundle.state_mean, bundle.state_std)[None].astype(np.float32)
+    hist = x[t - 3:t].copy()
+    off = hist[-1, :2].copy()
+    if TINY.anchor_xy:  # windows are relative to the last history frame's root x, y
+        hist[:, :2] -= off
+    H = normalise(hist, bundle.state_mean, bundle.state_std)[None].astype(np.float32)
     out = predict(bundle.params, TINY, H)
     first = denormalise(np.asarray(out["refined"])[0, 0].astype(np.float64), bundle.state_mean, bundle.state_std)
+    if TINY.anchor_xy:
+        first[:2] += off
     first[3:7] /= np.linalg.norm(first[3:7])
     np.testing.assert_allclose(np.concatenate([prior.target_qpos[t], prior.target_qvel[t]]), first, rtol=1e-5,
                                atol=1e-6)

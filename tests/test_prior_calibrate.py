@@ -47,11 +47,19 @@ def test_calibration_uses_only_calibration_clips(bundle, tmp_path):
 
 def test_calibration_statistics_match_definitions(bundle):
     clips = clip_map()
-    cal = calibrate(clips, ["a", "b"], bundle, CalibrationConfig())
+    cfg = CalibrationConfig()
+    cal = calibrate(clips, ["a", "b"], bundle, cfg)
     mean, std = state_stats([clips["a"], clips["b"]])
     np.testing.assert_allclose(cal.state_mean, mean)
-    np.testing.assert_allclose(cal.state_std, std)
-    H, _ = make_windows([clips["a"], clips["b"]], TINY.n_hist, TINY.n_fut, bundle.state_mean, bundle.state_std)
+    nq = np.shape(clips["a"].qpos if hasattr(clips["a"], "qpos") else clips["a"][0])[1] \
+        if (hasattr(clips["a"], "qpos") or isinstance(clips["a"], tuple)) else std.size
+    floor = np.r_[np.full(nq, cfg.scale_floor_q), np.full(std.size - nq, cfg.scale_floor_qd)]
+    np.testing.assert_allclose(cal.state_std, np.maximum(std, floor))
+    # without floors the scales are the plain expert std
+    raw = calibrate(clips, ["a", "b"], bundle, CalibrationConfig(scale_floor_q=0.0, scale_floor_qd=0.0))
+    np.testing.assert_allclose(raw.state_std, std)
+    H, _ = make_windows([clips["a"], clips["b"]], TINY.n_hist, TINY.n_fut, bundle.state_mean, bundle.state_std,
+                         anchor=(0, 1) if TINY.anchor_xy else None)
     out = predict(bundle.params, TINY, H)
     z = np.asarray(out["z"], np.float64)
     np.testing.assert_allclose(cal.z_mu, z.mean(0), rtol=1e-5, atol=1e-6)

@@ -78,11 +78,14 @@ def make_windows(
     mean=None,
     std=None,
     dtype=np.float32,
+    anchor: Sequence[int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """History ``H`` (B, n_hist, D) and future ``Y`` (B, n_fut, D) windows of every clip, clip by clip.
 
-    Windows appear in clip order, anchors ascending within a clip. With ``mean``/``std`` the windows
-    are normalised (:func:`normalise`); both or neither must be given.
+    Windows appear in clip order, anchors ascending within a clip. With ``anchor`` (state indices,
+    e.g. the root's ground-plane x, y), every window is first expressed relative to its last history
+    frame in those dimensions (:func:`anchor_windows`). With ``mean``/``std`` the windows are then
+    normalised (:func:`normalise`); both or neither must be given.
     """
     if n_hist < 1 or n_fut < 1:
         raise ValueError(f"make_windows: n_hist={n_hist} and n_fut={n_fut} must be >= 1")
@@ -95,11 +98,15 @@ def make_windows(
         n = len(x) - n_hist - n_fut + 1
         if n <= 0:
             continue
-        if mean is not None:
-            x = normalise(x, mean, std)
         anchors = np.arange(n_hist, n_hist + n)
-        Hs.append(x[anchors[:, None] + np.arange(-n_hist, 0)[None, :]])
-        Ys.append(x[anchors[:, None] + np.arange(n_fut)[None, :]])
+        H = x[anchors[:, None] + np.arange(-n_hist, 0)[None, :]]
+        Y = x[anchors[:, None] + np.arange(n_fut)[None, :]]
+        if anchor is not None:
+            H, Y, _ = anchor_windows(H, Y, anchor)
+        if mean is not None:
+            H, Y = normalise(H, mean, std), normalise(Y, mean, std)
+        Hs.append(H)
+        Ys.append(Y)
     if not Hs:
         return np.zeros((0, n_hist, D), dtype), np.zeros((0, n_fut, D), dtype)
     return np.concatenate(Hs).astype(dtype), np.concatenate(Ys).astype(dtype)
@@ -137,3 +144,41 @@ def split_windows(
         train.append(idx[keep])
     cat = lambda parts: np.concatenate(parts) if parts else np.zeros(0, np.int64)  # noqa: E731
     return cat(train), cat(held)
+
+
+def anchor_windows(H, Y, anchor: Sequence[int]):
+    """Express physical windows relative to the last history frame in the ``anchor`` dimensions.
+
+    ``H`` (B, N, D), ``Y`` (B, M, D) or None. The root's ground-plane position is the one part of the
+    state whose value is arbitrary (a walk 10 m from the origin is the same motion): subtracting
+    the last history frame's x, y makes the predictor translation-invariant in the ground plane, so
+    a long reference far from where the corpus clips were recorded is not out of distribution.
+    Returns ``(H, Y, offset)`` with ``offset`` (B, len(anchor)) to add back to predictions.
+    """
+    idx = np.asarray(anchor, dtype=int)
+    off = np.asarray(H)[:, -1, idx]
+    H = np.array(H, dtype=np.float64, copy=True)
+    H[:, :, idx] -= off[:, None, :]
+    if Y is not None:
+        Y = np.array(Y, dtype=np.float64, copy=True)
+        Y[:, :, idx] -= off[:, None, :]
+    return H, Y, off
+
+
+def window_state_stats(clips: Sequence[Any], n_hist: int, n_fut: int,
+                       anchor: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (floored at STD_FLOOR) over every frame of every (anchored) window of ``clips``:
+    the model-input normalisation when windows are anchored (otherwise equal to :func:`state_stats`
+    up to the weighting of frames)."""
+    if anchor is None:
+        return state_stats(clips)
+    H, Y = make_windows(clips, n_hist, n_fut, dtype=np.float64, anchor=anchor)
+    if len(H) == 0:
+        return state_stats(clips)
+    x = np.concatenate([H.reshape(-1, H.shape[2]), Y.reshape(-1, Y.shape[2])])
+    return x.mean(axis=0), np.maximum(x.std(axis=0), STD_FLOOR)
+
+
+def anchor_of(cfg: Any) -> tuple[int, int] | None:
+    """The anchored dimensions of a ``PredictorConfig`` (root x, y) or None."""
+    return (0, 1) if getattr(cfg, "anchor_xy", False) else None

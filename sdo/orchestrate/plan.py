@@ -308,7 +308,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
 
         sp = StagePlan(name, m.kind, spec, [], "todo")
         if isinstance(m, ValidationStage):
-            sp.lock_path = spec.lock_path()
+            sp.lock_path = spec.lock_path(store.root)
             sp.lock = read_lock(sp.lock_path)
             if sp.lock is not None:
                 sp.status = "frozen"

@@ -263,9 +263,15 @@ class StageSpec:
         base = f"stages[{self.index}]" if self.index is not None else ""
         return ".".join(p for p in (base, sub) if p) if not sub.startswith("[") else base + sub
 
-    def lock_path(self) -> Path | None:
+    def lock_path(self, store_root: Path | None = None) -> Path | None:
+        """The lock file: relative to the spec file, or to the run store with a ``store:`` prefix
+        (a lock that belongs to one store, as the quickstart's does)."""
         if isinstance(self.model, ValidationStage):
-            p = Path(self.model.lock_file)
+            text = self.model.lock_file
+            if text.startswith("store:"):
+                root = Path(store_root) if store_root is not None else Path("runs")
+                return (root / text[len("store:"):].lstrip("/")).resolve()
+            p = Path(text)
             return p if p.is_absolute() else (self.file.parent / p).resolve()
         return None
 

@@ -29,7 +29,7 @@ from scipy.stats import rankdata
 from sdo import energy
 from sdo.config import CalibrationConfig
 from sdo.model.train import PredictorBundle, predict_chunked
-from sdo.model.windows import clip_states, denormalise, make_windows
+from sdo.model.windows import anchor_of, clip_states, denormalise, make_windows
 from sdo.prior.calibrate import Calibration
 
 COLUMNS = ["horizon", "energy", "rho", "ci_low", "ci_high", "n"]
@@ -110,10 +110,10 @@ def window_energies_and_errors(
     if bad:
         raise ValueError(f"energy-error analysis: horizons {bad} outside 1..{c.n_fut}")
     states = [clip_states(x, f"validation clip {i}") for i, x in enumerate(clips)]
-    H, Y = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std)
+    H, Y = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std, anchor=anchor_of(c))
     if len(H) < 3:
         raise ValueError(f"energy-error analysis: validation clips give {len(H)} windows; need at least 3")
-    _, Y_phys = make_windows(states, c.n_hist, c.n_fut, dtype=np.float64)
+    _, Y_phys = make_windows(states, c.n_hist, c.n_fut, dtype=np.float64, anchor=anchor_of(c))
     out = predict_chunked(bundle.params, c, H)
     e_lat = np.asarray(calib.E_lat(out["z"].astype(np.float64)))
     e_ref = np.asarray(calib.E_ref(out["refined"].astype(np.float64), out["coarse"].astype(np.float64)))

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from sdo.model.train import PredictorBundle, predict_chunked
-from sdo.model.windows import clip_states, denormalise, normalise
+from sdo.model.windows import anchor_of, anchor_windows, clip_states, denormalise, normalise
 from sdo.prior.artifacts import ArtifactError, read_npz, write_npz
 from sdo.prior.calibrate import Calibration
 
@@ -81,11 +81,16 @@ def build_prior(reference: Any, layout: Any, bundle: PredictorBundle, calib: Cal
     E_lat, E_ref = np.zeros(T), np.zeros(T)
     valid = np.zeros(T, bool)
     if T > N:
-        xn = normalise(x, bundle.state_mean, bundle.state_std).astype(np.float32)
         ts = np.arange(N, T)
-        H = xn[ts[:, None] + np.arange(-N, 0)[None, :]]  # only states t-N..t-1
+        H = x[ts[:, None] + np.arange(-N, 0)[None, :]]  # only states t-N..t-1
+        anchor = anchor_of(bundle.cfg)
+        if anchor is not None:
+            H, _, off = anchor_windows(H, None, anchor)
+        H = normalise(H, bundle.state_mean, bundle.state_std).astype(np.float32)
         out = predict_chunked(bundle.params, bundle.cfg, H)
         first = denormalise(out["refined"][:, 0, :].astype(np.float64), bundle.state_mean, bundle.state_std)
+        if anchor is not None:
+            first[:, list(anchor)] += off  # back to the reference's ground-plane frame
         for blk in qb:
             first[:, blk] /= np.linalg.norm(first[:, blk], axis=1, keepdims=True)
         el = np.asarray(calib.E_lat(out["z"].astype(np.float64)))

@@ -28,7 +28,7 @@ import numpy as np
 from sdo import energy
 from sdo.config import CalibrationConfig
 from sdo.model.train import PredictorBundle, predict_chunked
-from sdo.model.windows import clip_states, make_windows, state_stats
+from sdo.model.windows import anchor_of, clip_states, make_windows, state_stats
 from sdo.prior.artifacts import ArtifactError, read_npz, write_npz
 
 KIND, FORMAT = "calibration", "sdo.calibration/1"
@@ -64,6 +64,14 @@ class Calibration:
                                    self.energy_clip)
 
 
+def _nq_of(clip: Any, D: int) -> int:
+    """qpos width of a clip (a Trajectory, a (qpos, qvel) pair); a bare (T, D) state counts as all qpos."""
+    q = getattr(clip, "qpos", None)
+    if q is None and isinstance(clip, (tuple, list)) and len(clip) == 2:
+        q = clip[0]
+    return int(np.shape(q)[1]) if q is not None else D
+
+
 def calibrate(
     clips: Mapping[str, Any], calibration: Sequence[str], bundle: PredictorBundle, cfg: CalibrationConfig
 ) -> Calibration:
@@ -80,8 +88,10 @@ def calibrate(
         if x.shape[1] != D:
             raise ValueError(f"calibrate: clip {n!r} has state dimension {x.shape[1]}, the predictor expects {D}")
     mean, std = state_stats(states)
+    nq = _nq_of(clips[names[0]], D)
+    std = np.concatenate([np.maximum(std[:nq], cfg.scale_floor_q), np.maximum(std[nq:], cfg.scale_floor_qd)])
     c = bundle.cfg
-    H, _ = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std)
+    H, _ = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std, anchor=anchor_of(c))
     if len(H) < 2:
         raise ValueError(f"calibrate: calibration clips give {len(H)} windows; need at least 2 "
                          f"(each clip needs >= {c.n_hist + c.n_fut} frames)")
