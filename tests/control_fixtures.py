@@ -63,8 +63,11 @@ def tiny_xml(gravity: bool = True, damping: float = 1.0) -> str:
     """The tiny walker; ``gravity=False`` floats it and a large ``damping`` makes the legs stop
     unless driven (with :func:`ramp_qpos`, an easy tracking task for PPO tests)."""
     xml = TINY_XML.replace('damping="1"', f'damping="{damping}"')
-    if not gravity:
+    if not gravity:  # floating in space: no gravity and no floor (no contacts: a smaller program)
         xml = xml.replace('<option timestep="0.002"/>', '<option timestep="0.002" gravity="0 0 0"/>')
+        xml = xml.replace('<geom name="floor" type="plane" size="10 10 0.1" contype="1" conaffinity="0"/>', "")
+        # and no joint limits: with no constraint rows at all MJX skips its solver (much faster to compile)
+        xml = xml.replace('limited="true" ', 'limited="false" ').replace(' range="-2 0.1"', "")
     return xml
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from control_fixtures import SITES, TINY_XML, tiny_layout, tiny_model, tiny_qpos  # noqa: E402
+from control_fixtures import SITES, TINY_XML, tiny_layout, tiny_model, tiny_qpos, tiny_xml  # noqa: E402
 
 from sdo.config import EnvConfig, MimicConfig  # noqa: E402
 from sdo.control.env import ImitationEnv, PriorArrays, SDOParams, kinematic_reference  # noqa: E402
@@ -23,7 +23,9 @@ def env():
     refs = [kinematic_reference(m, tiny_qpos(120), 0.01, SITES),
             kinematic_reference(m, tiny_qpos(90, phase=1.0, yaw_rate=-0.2), 0.01, SITES)]
     cfg = EnvConfig(episode_steps=10, mimic=MimicConfig(sites=["upper_body", "right_foot", "left_foot", "head"]))
-    return ImitationEnv(cfg, TINY_XML, tiny_layout(), refs, reset_margin=20)
+    # floating variant (no floor, no joint limits): a much smaller MJX program to compile on CPU; contacts
+    # are exercised by tests/test_control_humanoid.py
+    return ImitationEnv(cfg, tiny_xml(gravity=False), tiny_layout(), refs, reset_margin=20)
 
 
 @pytest.fixture(scope="module")

@@ -423,7 +423,14 @@ class ImitationEnv:
         cont = State(data=data, obs=self._obs(qpos, qvel, p, traj, t1), reward=reward, done=done.astype(f),
                      metrics=metrics, info=cont_info)
         fresh = self.reset(k_reset, p)
-        fresh_info = dict(fresh.info, rng=rng)
-        new = State(data=fresh.data, obs=fresh.obs, reward=reward, done=done.astype(f), metrics=metrics,
-                    info=fresh_info)
-        return jax.tree.map(lambda x, y: jnp.where(done, x, y), new, cont)
+        sel = lambda x, y: jnp.where(done, x, y)  # noqa: E731
+        # Only the integration state is selected; every derived field of mjx.Data (positions, contacts,
+        # constraint arrays) is recomputed from qpos/qvel by the next mjx.step, so selecting the whole
+        # Data pytree would only cost memory traffic.
+        fd, cd = fresh.data, cont.data
+        data = cd.replace(qpos=sel(fd.qpos, cd.qpos), qvel=sel(fd.qvel, cd.qvel), act=sel(fd.act, cd.act),
+                          ctrl=sel(fd.ctrl, cd.ctrl), qacc_warmstart=sel(fd.qacc_warmstart, cd.qacc_warmstart),
+                          time=sel(fd.time, cd.time))
+        info = jax.tree.map(sel, dict(fresh.info, rng=rng), cont_info)
+        return State(data=data, obs=sel(fresh.obs, cont.obs), reward=reward, done=done.astype(f),
+                     metrics=metrics, info=info)
