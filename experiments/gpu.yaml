@@ -25,7 +25,7 @@ stages:
     inputs: {data: data}
     seed: 0
     model: {}   # Table 1 at full size (61.6M parameters)
-    train: {batch_size: 256, learning_rate: 2.0e-4, coarse_steps: 3000, refine_train_steps: 800,
+    train: {batch_size: 256, learning_rate: 2.0e-4, coarse_steps: 1000, refine_train_steps: 400,
             eval_every: 200, patience: 5, checkpoint_every: 500}
     resources: {num_gpus: 1}
 
@@ -40,7 +40,7 @@ stages:
     ppo: {total_timesteps: 2048000, checkpoint_every: 5}
     grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [0.5, 2.0]}
     seeds: [0, 1, 2]
-    lock_file: "store:locks/validation.json"
+    lock_file: locks/paper-eq23.json   # frozen: Eq. 23 (no GPU time for the sweep this round)
     resources: {num_gpus: 1, group_size: 6}
 
   - kind: diagnostic

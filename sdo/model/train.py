@@ -69,7 +69,7 @@ def predict_chunked(params, cfg: PredictorConfig, H, chunk: int = EVAL_CHUNK) ->
     H = np.asarray(H, np.float32)
     n = len(H)
     outs: dict[str, list] = {"z": [], "coarse": [], "refined": []}
-    chunk = max(1, min(chunk, n)) if n else 1
+    chunk = max(1, int(chunk))  # one fixed shape (the last chunk padded): one compile, whatever n is
     for i in range(0, n, chunk):
         h = H[i : i + chunk]
         k = len(h)
