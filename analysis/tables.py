@@ -94,6 +94,8 @@ def table3_roles(roles: pd.DataFrame) -> pd.DataFrame:
     rows = []
     for _, r in sorted(roles.iterrows(), key=lambda kv: order.get(str(kv[1]["role"]), 99)):
         clips = r["clips"]
+        if isinstance(clips, str) and not clips.strip().lstrip("-").isdigit():  # names, space/comma separated
+            clips = [c for c in clips.replace(",", " ").split() if c]
         if isinstance(clips, (list, tuple, np.ndarray)):
             names = [str(c) for c in clips]
             n_clips, clip_names = len(names), ", ".join(names)
