@@ -89,13 +89,13 @@ def test_paired_bad_files(tmp_path, content, expect):
     assert "Traceback" not in r.stderr
 
 
-def test_report_spec_without_engine_exits_2(tmp_path):
+def test_report_bad_spec_exits_2(tmp_path):
     spec = tmp_path / "study.yaml"
     spec.write_text("name: x\n")
     r = cli(spec)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "report_source" in lines[0] and "Traceback" not in r.stderr
+    assert len(lines) == 1 and "study.yaml: study: Field required" in lines[0] and "Traceback" not in r.stderr
     r = cli(tmp_path / "nope.yaml")
     assert r.returncode == 2 and "no such file" in r.stderr
     r = cli()

@@ -17,7 +17,7 @@ import pandas as pd
 
 from .plan import code_version as _code_version
 from .plan import git_sha, make_plan
-from .spec import load_study
+from .spec import SpecError, load_study
 from .store import RunStore
 
 SWEPT = ("beta", "lambda_ref", "tau_energy", "tau_distance")
@@ -62,11 +62,12 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
             rows.append(row)
             if r.key:
                 for m in store.run(r.key).read_metrics():
-                    step = m.get("step")
+                    x = m.get("train/env_steps", m.get("step"))  # against environment steps where known
                     for name, v in m.items():
-                        if name.startswith("train/") and isinstance(v, (int, float)):
+                        if name.startswith("train/") and name not in ("train/env_steps", "train/update") \
+                                and isinstance(v, (int, float)):
                             curves.append({"run_key": r.key, "stage": r.stage, "condition": r.condition,
-                                           "seed": r.seed, "step": step, "metric": name, "value": float(v)})
+                                           "seed": r.seed, "step": x, "metric": name, "value": float(v)})
     return rows, curves, extra
 
 
@@ -101,7 +102,10 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
     rs = RunStore(store or "runs")
     if spec_path is None:
         return _collect_experiment(experiment, rs)
-    study = load_study(spec_path)
+    try:
+        study = load_study(spec_path)
+    except SpecError as e:  # one line, exit 2 in the CLI (no traceback)
+        raise ValueError(str(e)) from None
     plan = make_plan(study, rs)
     rows, curves, extra = _run_rows(plan, rs)
     spearman = roles = None
