@@ -363,6 +363,8 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
                     if lock is not None:
                         cfg["sdo"].update({k: lock["locked"][k] for k in SWEPT})
                     cfg["sdo"]["ungated"] = cond == "ungated"
+                    if cond == "baseline":  # the config says what ran: no SDO term (Eq. 6 with beta = 0)
+                        cfg["sdo"]["beta"] = 0.0
                     sp.runs.append(mk(cond, {}, seed, cfg))
         else:
             sp.runs.append(mk("", {}, m.seed, base_cfg))
