@@ -95,6 +95,31 @@ def _lock(plan) -> dict | None:
     return None
 
 
+def _n_done(plan) -> int:
+    return sum(1 for r in plan.runs if r.status == "done")
+
+
+def _plan_for_store(study, rs: RunStore):
+    """The plan under the current code version; if the store holds this study's runs under another
+    code version (the code changed after they ran) and that plan finds more finished runs, report
+    those runs, and say so in the provenance (``code_version`` is then the runs')."""
+    plan = make_plan(study, rs)
+    seen: dict[str, float] = {}
+    for k in rs.keys():
+        cfg = rs.run(k).config() or {}
+        if cfg.get("study") == study.name and cfg.get("code_version"):
+            p = rs.run(k).path / "config.json"
+            seen[cfg["code_version"]] = max(seen.get(cfg["code_version"], 0.0), p.stat().st_mtime)
+    best = plan
+    for cv in sorted(seen, key=seen.get, reverse=True):
+        if cv == plan.code_version:
+            continue
+        alt = make_plan(study, rs, code_version_override=cv)
+        if _n_done(alt) > _n_done(best):
+            best = alt
+    return best
+
+
 def collect_study(spec_path: str | None = None, store: str | None = None, experiment: str | None = None):
     """Return ``(StudyTables, study_name, provenance)`` for a spec (or an MLflow experiment)."""
     from analysis.report import StudyTables
@@ -106,7 +131,7 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
         study = load_study(spec_path)
     except SpecError as e:  # one line, exit 2 in the CLI (no traceback)
         raise ValueError(str(e)) from None
-    plan = make_plan(study, rs)
+    plan = _plan_for_store(study, rs)
     rows, curves, extra = _run_rows(plan, rs)
     spearman = roles = None
     cal = extra["calibration"]
