@@ -60,7 +60,7 @@ def stop_server(proc):
 
 def env(**x):
     return {**os.environ, "SDO_STAGE_MODULES": STAGES, "SDO_CODE_VERSION": "srv-test", "SDO_FAKE_STEP_S": "0.01",
-            "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "5", **x}
+            "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "5", "SDO_NO_REPORT": "1", **x}
 
 
 def sdo(cwd, *args, **x):

@@ -19,7 +19,8 @@ STAGES = str(REPO / "tests" / "_orchestrate_stages.py")
 
 
 def env(**extra):
-    e = {**os.environ, "SDO_STAGE_MODULES": STAGES, "SDO_CODE_VERSION": "test-cv", "SDO_FAKE_STEP_S": "0.01"}
+    e = {**os.environ, "SDO_STAGE_MODULES": STAGES, "SDO_CODE_VERSION": "test-cv", "SDO_FAKE_STEP_S": "0.01",
+         "SDO_NO_REPORT": "1"}  # the study report is tested in test_quickstart_e2e.py
     e.update(extra)
     return e
 

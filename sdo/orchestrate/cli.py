@@ -2,9 +2,12 @@
 
     sdo-run SPEC [--dry-run] [--json] [--store DIR] [--executor inprocess|ray] [--ray-address ADDR]
                  [--tracking-uri URI] [--no-mlflow] [--set k=v ...] [--only STAGE]
-                 [--stages-module MOD ...] [--retry-failed]
+                 [--stages-module MOD ...] [--retry-failed] [--report-dir DIR] [--no-report]
     sdo-run sync SPEC [--store DIR] [--tracking-uri URI] [--set k=v ...]
     sdo-run status SPEC [--store DIR] [--json] [--set k=v ...]
+
+When the runs are over (not on --dry-run, a refusal or Ctrl-C) the study report is built into
+reports/<study>/ (--report-dir DIR, --no-report); a report error is printed and does not change the exit code.
 
 Exit codes: 0 done, 1 some run failed, 2 refused input (one line on stderr, nothing written),
 130 interrupted (resumable: run the same command again).
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 from .runner import EXIT_USAGE, EngineError
@@ -40,6 +44,10 @@ def _parser(cmd: str) -> argparse.ArgumentParser:
         p.add_argument("--stages-module", action="append", default=[], metavar="MOD",
                        help="extra module (dotted name or .py path) registering stage functions")
         p.add_argument("--retry-failed", action="store_true", help="run failed runs again")
+        p.add_argument("--report-dir", default=None, metavar="DIR",
+                       help="where the study report goes when the runs are over (default reports/<study>/)")
+        p.add_argument("--no-report", action="store_true",
+                       help="do not build the study report at the end (also: environment SDO_NO_REPORT=1)")
     if cmd in ("run", "sync"):
         p.add_argument("--tracking-uri", default="sqlite:///mlflow.db", help="MLflow tracking URI")
     if cmd == "run":
@@ -93,7 +101,9 @@ def main(argv: list[str] | None = None) -> int:
         res = run_study(args.spec, overrides=args.overrides, store=args.store, executor=args.executor,
                         ray_address=args.ray_address, tracking_uri=None if args.no_mlflow else args.tracking_uri,
                         only=args.only, stages_modules=args.stages_module, retry_failed=args.retry_failed,
-                        handle_sigint=True, sync_every=args.sync_every)
+                        handle_sigint=True, sync_every=args.sync_every,
+                        report=not (args.no_report or os.environ.get("SDO_NO_REPORT", "") not in ("", "0")),
+                        report_dir=args.report_dir)
         return res.exit_code
     except (SpecError, RegistryError, ExecutorError, EngineError) as e:
         return _refuse(str(e))

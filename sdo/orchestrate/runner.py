@@ -50,8 +50,12 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
               executor: str = "auto", ray_address: str | None = None, ray_init: dict | None = None,
               tracking_uri: str | None = "sqlite:///mlflow.db", only: str | None = None,
               stages_modules: list[str] | tuple[str, ...] = (), retry_failed: bool = False,
-              stream: TextIO | None = None, handle_sigint: bool = False, sync_every: float = 10.0) -> StudyResult:
+              stream: TextIO | None = None, handle_sigint: bool = False, sync_every: float = 10.0,
+              report: bool = False, report_dir: str | os.PathLike | None = None) -> StudyResult:
     """Run a study to completion (or until Ctrl-C). ``tracking_uri=None`` skips MLflow.
+
+    ``report=True`` builds the study report (``analysis``) once the runs are over (not after Ctrl-C),
+    into ``report_dir`` (default ``reports/<study>/``); a report error is printed, never raised.
 
     Raises SpecError / RegistryError / ExecutorError before anything is written."""
     from .progress import make_reporter, print_summary
@@ -243,12 +247,35 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     failed = [r.key for r in plan.runs if r.status in ("failed", "blocked") and r.key]
     stuck = [sp.name for sp in plan.stages.values() if sp.status not in ("done", "frozen")]
     interrupted = stop.is_set()
+    report_line = None
+    if report and not interrupted:
+        report_line = _build_report(spec_path, overrides, st, report_dir)
     stream.write(f"results: {st.root}\n")
+    if report_line:
+        stream.write(report_line + "\n")
     if tracking_uri:
         stream.write(f"MLflow: experiment '{study.name}' at {tracking_uri}; open it with "
                      f"`mlflow ui --backend-store-uri {tracking_uri}`\n")
     code = EXIT_INTERRUPTED if interrupted else (EXIT_FAILED if failed or stuck else EXIT_OK)
     return StudyResult(plan, code, interrupted, failed, tracking_uri)
+
+
+def _build_report(spec_path, overrides, st: RunStore, report_dir) -> str:
+    """Build the study report; return the one line to print (where it is, or why it is not there).
+
+    ``analysis`` (pandas, matplotlib) is imported here only, so the engine stays import-light."""
+    if overrides:  # the report reader plans the spec as written: its run keys would not be this run's
+        return "report: not built (the report reader, sdo-report, cannot apply --set overrides)"
+    hint = f"sdo-report {spec_path} --store {st.root}"
+    try:
+        from analysis.report import build_report_from_spec
+
+        res = build_report_from_spec(str(spec_path), out_dir=report_dir, store=str(st.root))
+    except Exception as e:  # noqa: BLE001 - the runs are done and safe in the store; the report is extra
+        msg = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
+        return f"report: not built ({type(e).__name__}{': ' + msg if msg else ''}); later: {hint}"
+    n_missing = len(res.missing)
+    return (f"report: {res.index_html}" + (f" ({n_missing} item(s) missing, listed on the page)" if n_missing else ""))
 
 
 def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite:///mlflow.db", only=None) -> int:

@@ -1,0 +1,266 @@
+"""The quickstart end to end, through the real ``sdo-run`` CLI (issue 7, points 2 and 3).
+
+One uninterrupted run of ``experiments/quickstart.yaml`` (the whole real pipeline at toy scale) is the
+reference: exit 0, one MLflow experiment with a parent run per stage and one child run per run key, the
+report under ``reports/quickstart/`` and the closing lines naming it and the MLflow UI command.
+
+A second store is SIGKILLed while a diagnostic run is half-way (a checkpoint on disk, validation done)
+and the same command is run again: finished runs are not run again, the interrupted runs resume from
+their checkpoints, MLflow holds no duplicated or orphaned runs, and ``runs.csv``'s eval columns equal
+the reference run's exactly. To save CI time the second store starts with the reference run's finished
+dataset / predictor / calibration run dirs (the store is content-addressed: same keys, same inputs), so
+only the control stages are trained twice; their compiled programs come from the JAX cache.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sdo.orchestrate import RunStore, code_version, load_study, make_plan
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+SPEC = REPO / "experiments" / "quickstart.yaml"
+STUDY = "quickstart"
+UPSTREAM = ("data", "predictor", "calibration")   # copied into the kill test's store
+CONTROL = ("validation", "diagnostic", "formal")
+SWEPT = ["beta", "lambda_ref", "tau_energy", "tau_distance"]
+RUN_TIMEOUT = 1200
+# Pin the code version for the whole module: both stores must agree on run keys even if someone edits
+# sdo/ while this runs (it is the hash the engine would compute itself at this moment).
+CODE_VERSION = code_version()
+
+
+def _env() -> dict:
+    e = {k: v for k, v in os.environ.items()
+         if k not in ("SDO_STAGE_MODULES", "SDO_NO_REPORT", "SDO_FAKE_STEP_S")}
+    e.update(JAX_PLATFORMS="cpu", SDO_CODE_VERSION=CODE_VERSION, PYTHONUNBUFFERED="1",
+             JAX_COMPILATION_CACHE_DIR=os.environ.get("JAX_COMPILATION_CACHE_DIR", str(REPO / ".jax_cache")),
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5"))
+    return e
+
+
+def _cmd(d: Path) -> list[str]:
+    return [sys.executable, "-m", "sdo.orchestrate.cli", str(SPEC), "--executor", "inprocess",
+            "--store", str(d / "runs"), "--tracking-uri", _uri(d)]
+
+
+def _uri(d: Path) -> str:
+    return f"sqlite:///{d / 'mlflow.db'}"
+
+
+def _run_to_end(d: Path, log_name: str) -> tuple[subprocess.CompletedProcess, float]:
+    t = time.monotonic()
+    with open(d / log_name, "w") as log:
+        r = subprocess.run(_cmd(d), cwd=d, env=_env(), stdout=log, stderr=subprocess.STDOUT, text=True,
+                           timeout=RUN_TIMEOUT)
+    r.stdout = (d / log_name).read_text()
+    return r, time.monotonic() - t
+
+
+def _tail(text: str, n: int = 40) -> str:
+    return "\n".join(text.splitlines()[-n:])
+
+
+def _plan(d: Path):
+    old = os.environ.get("SDO_CODE_VERSION")
+    os.environ["SDO_CODE_VERSION"] = CODE_VERSION
+    try:
+        return make_plan(load_study(SPEC), RunStore(d / "runs"))
+    finally:
+        if old is None:
+            os.environ.pop("SDO_CODE_VERSION", None)
+        else:
+            os.environ["SDO_CODE_VERSION"] = old
+
+
+def _status(run_dir: Path) -> dict:
+    return json.loads((run_dir / "status.json").read_text())
+
+
+def _stage_of(run_dir: Path) -> str | None:
+    try:
+        return json.loads((run_dir / "config.json").read_text()).get("stage")
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _ckpt_steps(run_dir: Path) -> list[int]:
+    return sorted(int(p.stem.split("-")[1]) for p in (run_dir / "checkpoints").glob("ckpt-*")
+                  if p.suffix in (".npz", ".bin"))
+
+
+def _check_mlflow(d: Path, plan) -> dict[str, object]:
+    """One experiment, one parent per stage, one finished child per planned run key, nothing else."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=_uri(d))
+    names = {e.name for e in client.search_experiments()} - {"Default"}
+    assert names == {STUDY}, f"MLflow experiments: {names}"
+    exp = client.get_experiment_by_name(STUDY)
+    runs = client.search_runs([exp.experiment_id], max_results=10_000)
+    parents = [r for r in runs if r.data.tags.get("sdo.role") == "stage"]
+    children = [r for r in runs if r.data.tags.get("sdo.role") == "run"]
+    assert len(parents) + len(children) == len(runs), "runs without an sdo.role tag"
+    parent_stage = {r.info.run_id: r.data.tags["sdo.stage"] for r in parents}
+    assert sorted(parent_stage.values()) == sorted(plan.stages), f"stage parents: {sorted(parent_stage.values())}"
+    keys = [r.data.tags["sdo.run_key"] for r in children]
+    assert len(keys) == len(set(keys)), "duplicated MLflow child runs"
+    planned = {r.key: r for r in plan.runs if r.key}
+    assert set(keys) == set(planned), (f"MLflow child runs vs plan: extra {set(keys) - set(planned)}, "
+                                       f"missing {set(planned) - set(keys)}")
+    by_key = {}
+    for c in children:
+        t = c.data.tags
+        pid = t.get("mlflow.parentRunId")
+        assert pid in parent_stage, f"orphaned MLflow run {t['sdo.run_key']} (parent {pid})"
+        assert parent_stage[pid] == t["sdo.stage"] == planned[t["sdo.run_key"]].stage
+        assert c.info.status == "FINISHED" and t.get("sdo.status") == "done", (t["sdo.run_key"], c.info.status)
+        by_key[t["sdo.run_key"]] = c
+    for p in parents:
+        assert p.info.status == "FINISHED", (p.data.tags["sdo.stage"], p.info.status)
+    return by_key
+
+
+def _check_closing_lines(out: str, d: Path) -> None:
+    lines = [ln for ln in out.splitlines() if ln.strip()]
+    assert lines[-2].startswith("report: reports/quickstart/index.html"), _tail(out)
+    assert f"mlflow ui --backend-store-uri {_uri(d)}" in lines[-1], _tail(out)
+
+
+# ------------------------------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    d = tmp_path_factory.mktemp("quickstart_ref")
+    r, wall = _run_to_end(d, "run.log")
+    print(f"\nquickstart (uninterrupted): {wall:.0f} s")
+    assert r.returncode == 0, _tail(r.stdout)
+    return d, r.stdout, wall
+
+
+# -------------------------------------------------------------------------------------------- tests
+def test_uninterrupted_run(reference):
+    d, out, _ = reference
+    _check_closing_lines(out, d)
+    plan = _plan(d)
+    assert all(r.status == "done" for r in plan.runs if r.key), [(r.stage, r.status) for r in plan.runs]
+    assert all(sp.status in ("done", "frozen") for sp in plan.stages.values())
+    assert (d / "runs" / "locks" / "validation.json").is_file()  # store-relative lock
+    children = _check_mlflow(d, plan)
+    # a control run's child carries its eval result and training curve
+    r0 = next(r for r in plan.runs if r.stage == "formal")
+    m = children[r0.key].data.metrics
+    assert math.isfinite(m["result.eval_return"]) and "train/mimic_return" in m
+
+    rep = d / "reports" / STUDY
+    runs = pd.read_csv(rep / "runs.csv")
+    need = ["stage", "condition", "seed", "run_key", "total_timesteps", "eval_return", "eval_episode_length",
+            "status", *SWEPT]
+    assert not set(need) - set(runs.columns), f"runs.csv lacks {set(need) - set(runs.columns)}"
+    n_control = sum(len(plan.stages[s].runs) for s in CONTROL)
+    assert len(runs) == n_control == 6 + 6 + 6
+    assert set(runs["status"]) == {"done"}
+    assert runs["eval_return"].notna().all() and runs["eval_episode_length"].gt(0).all()
+    assert set(runs["run_key"]) == {r.key for s in CONTROL for r in plan.stages[s].runs}
+    assert (runs["total_timesteps"] == 4096).all()
+    paired = json.loads((rep / "paired.json").read_text())
+    assert paired["available"] is True and paired["comparisons"]["return"]["seeds"] == [0, 1, 2]
+    for fig in ("fig3_validation", "fig4_spearman", "fig5_diagnostic", "fig6_paired"):
+        png = rep / "figures" / f"{fig}.png"
+        assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", fig
+    tables = {p.stem for p in (rep / "tables").iterdir()}
+    assert {"table3_roles", "table4_settings", "table5_return", "table5_episode_length"} <= tables, tables
+    index = (rep / "index.html").read_text()
+    assert "figures/fig6_paired.png" in index and "runs.csv" in index
+
+
+def test_sigkill_then_resume(reference, tmp_path):
+    ref, _, ref_wall = reference
+    d = tmp_path
+    store = d / "runs"
+    ref_plan = _plan(ref)
+    for sp in ref_plan.stages.values():
+        if sp.name in UPSTREAM:
+            for r in sp.runs:
+                shutil.copytree(ref / "runs" / r.key, store / r.key)
+
+    t0 = time.monotonic()
+    log = open(d / "killed.log", "w")
+    p = subprocess.Popen(_cmd(d), cwd=d, env=_env(), stdout=log, stderr=subprocess.STDOUT,
+                         start_new_session=True)
+    partial: dict[str, int] = {}
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT
+        while not partial:
+            assert p.poll() is None, f"exited ({p.returncode}) before it could be killed:\n" + \
+                _tail((d / "killed.log").read_text())
+            assert time.monotonic() < deadline, "no diagnostic checkpoint in time"
+            dirs = [x for x in store.iterdir() if (x / "status.json").is_file()] if store.is_dir() else []
+            val_done = [x for x in dirs if _stage_of(x) == "validation" and _status(x)["status"] == "done"]
+            for x in dirs:
+                if _stage_of(x) == "diagnostic" and _ckpt_steps(x) and _status(x)["status"] == "running" and val_done:
+                    partial[x.name] = 1
+            if not partial:
+                time.sleep(0.2)
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        log.close()
+    t_kill = time.monotonic() - t0
+
+    before = {}
+    for x in store.iterdir():
+        if (x / "status.json").is_file():
+            st = _status(x)
+            before[x.name] = dict(st, _mtime=(x / "status.json").stat().st_mtime_ns, _stage=_stage_of(x),
+                                  _ckpt=(_ckpt_steps(x) or [None])[-1])
+    done_before = {k for k, v in before.items() if v["status"] == "done"}
+    cut = {k: v["_ckpt"] for k, v in before.items() if v["status"] == "running" and v["_ckpt"]}
+    assert {before[k]["_stage"] for k in done_before} >= {*UPSTREAM, "validation"}
+    assert cut and {before[k]["_stage"] for k in cut} == {"diagnostic"}
+    assert all(before[k]["attempts"] == 1 for k in cut)
+
+    r, t_resume = _run_to_end(d, "resumed.log")
+    print(f"\nkilled after {t_kill:.0f} s, resumed run {t_resume:.0f} s (reference {ref_wall:.0f} s)")
+    assert r.returncode == 0, _tail(r.stdout)
+    _check_closing_lines(r.stdout, d)
+
+    plan = _plan(d)
+    assert {r.key for r in plan.runs} == {r.key for r in ref_plan.runs}  # same study, same keys
+    for k in done_before:  # finished runs were not run again
+        x = store / k
+        st = _status(x)
+        assert (x / "status.json").stat().st_mtime_ns == before[k]["_mtime"], k
+        assert st["attempts"] == before[k]["attempts"] and st["finished"] == before[k]["finished"], k
+    for k, step in cut.items():  # the interrupted ones resumed from their checkpoints
+        st = _status(store / k)
+        assert st["status"] == "done" and st["attempts"] == 2 and st["resumed_from"] == step, (k, st)
+    for rr in plan.runs:
+        assert rr.status == "done", (rr.stage, rr.key, rr.status)
+        if rr.key not in before:  # not started before the kill: one attempt
+            assert _status(store / rr.key)["attempts"] == 1
+    _check_mlflow(d, plan)
+
+    a = pd.read_csv(ref / "reports" / STUDY / "runs.csv")
+    b = pd.read_csv(d / "reports" / STUDY / "runs.csv")
+    on = ["stage", "condition", "seed", *SWEPT]
+    m = a.merge(b, on=on, suffixes=("_ref", "_kill"), how="outer", validate="one_to_one", indicator=True)
+    assert (m["_merge"] == "both").all() and len(m) == len(a) == len(b)
+    assert (m["run_key_ref"] == m["run_key_kill"]).all()
+    for col in ("eval_return", "eval_episode_length"):
+        diff = m[m[f"{col}_ref"] != m[f"{col}_kill"]]
+        assert diff.empty, f"{col} differs after kill + resume:\n{diff[on + [f'{col}_ref', f'{col}_kill']]}"
