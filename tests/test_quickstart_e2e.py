@@ -36,7 +36,7 @@ STUDY = "quickstart"
 UPSTREAM = ("data", "predictor", "calibration")   # copied into the kill test's store
 CONTROL = ("validation", "diagnostic", "formal")
 SWEPT = ["beta", "lambda_ref", "tau_energy", "tau_distance"]
-RUN_TIMEOUT = 1200
+RUN_TIMEOUT = 900  # a hang (see the report: XLA CPU deadlock) fails instead of blocking CI
 # Pin the code version for the whole module: both stores must agree on run keys even if someone edits
 # sdo/ while this runs (it is the hash the engine would compute itself at this moment).
 CODE_VERSION = code_version()
