@@ -272,7 +272,16 @@ def paired_t_power(dz: float, n: int, *, alpha: float = 0.05) -> float:
     df = n - 1
     tcrit = stats.t.ppf(1 - alpha / 2.0, df)
     ncp = dz * math.sqrt(n)
-    return float(stats.nct.sf(tcrit, df, ncp) + stats.nct.cdf(-tcrit, df, ncp))
+    p = stats.nct.sf(tcrit, df, ncp) + stats.nct.cdf(-tcrit, df, ncp)
+    if not math.isfinite(p):  # scipy's nct loses precision at df = 1 and a large ncp: integrate over chi2
+        from scipy import integrate
+
+        def f(v):
+            s = tcrit * math.sqrt(v / df)
+            return stats.chi2.pdf(v, df) * (stats.norm.sf(s - ncp) + stats.norm.cdf(-s - ncp))
+
+        p = integrate.quad(f, 0, np.inf, limit=200)[0]
+    return float(p)
 
 
 def min_detectable_dz(n: int, *, power: float = 0.8, alpha: float = 0.05) -> float:

@@ -240,8 +240,23 @@ def _device() -> str:
 
 def _control_group(ctxs: list[RunContext], role: str) -> list:
     """Train the runs of one group as one vmapped PPO program, then evaluate each (Sec. 4.4)."""
-    # runs resume together only from the same checkpoint step; otherwise each step-set is its own group
+    # A group resumes together from one common checkpoint step, so that the vmapped program (and its
+    # numbers) is the same as in an uninterrupted run. A kill while the group's checkpoints were being
+    # written leaves some runs one checkpoint ahead: roll those back to the common step (their older
+    # checkpoint, or a fresh start at step 0) and drop their metrics past it.
     steps = [(c.ckpt.latest_step() or 0) for c in ctxs]
+    if len(set(steps)) > 1:
+        common = min(steps)
+        ok = all(s == common or common == 0 or any(st == common for st, _ in c.ckpt._list())
+                 for c, s in zip(ctxs, steps))
+        if ok:
+            for c, s in zip(ctxs, steps):
+                if s > common:
+                    for st, path in c.ckpt._list():
+                        if st > common:
+                            path.unlink(missing_ok=True)
+                    c._run.truncate_metrics(common)
+            steps = [(c.ckpt.latest_step() or 0) for c in ctxs]
     if len(set(steps)) > 1:
         out: dict[int, Any] = {}
         for s in sorted(set(steps)):

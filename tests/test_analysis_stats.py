@@ -270,3 +270,12 @@ def test_compare_family_dict_and_dataframe():
     assert f2.t_pvalues == pytest.approx(f.t_pvalues)
     with pytest.raises(ValueError, match="comparison 'x'"):
         compare_family({"x": ([1.0], [2.0])})
+
+
+def test_min_detectable_dz_at_two_pairs_is_finite():
+    # scipy's noncentral t is NaN at df = 1 for large noncentrality; the power falls back to quadrature
+    from analysis.stats import min_detectable_dz, paired_t_power
+
+    dz = min_detectable_dz(2)
+    assert 11.0 < dz < 12.0
+    assert abs(paired_t_power(dz, 2) - 0.8) < 1e-6

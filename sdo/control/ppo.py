@@ -297,7 +297,10 @@ class Trainer:
     def compiled_init(self, batched: bool):
         key = ("init", batched)
         if key not in self._chunks:
-            f = jax.vmap(self.init, in_axes=(0, None)) if batched else self.init
+            # lax.map, not vmap: a vmapped orthogonal init batches QR (LAPACK geqrf), which deadlocks
+            # XLA's CPU thread pool on 2 cores (jax 0.10.2); mapping runs one init per run, the same
+            # numbers as an unbatched init
+            f = (lambda rngs, p: jax.lax.map(lambda k: self.init(k, p), rngs)) if batched else self.init
             self._chunks[key] = jax.jit(f)
         return self._chunks[key]
 
