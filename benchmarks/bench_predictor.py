@@ -57,7 +57,7 @@ def main(argv=None) -> int:
     H, Y = X[:, : cfg.n_hist], X[:, cfg.n_hist :]
 
     params = init_params(cfg, D, 0)
-    opt, step1, step2, _, _ = _step_fns(cfg, tc, D)
+    opt, opt2, step1, step2, _, _ = _step_fns(cfg, tc, D)
     res = {"device": a.device, "jax_device": str(jax.devices()[0]), "jax": jax.__version__,
            "python": platform.python_version(), "state_dim": D, "batch": batch, "timed_steps": steps,
            "param_count": counts, "config": cfg.model_dump()}
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     res["coarse"] = {"first_step_s": compile1, "step_s": dt1 / steps, "windows_per_s": batch * steps / dt1}
     print(f"coarse: first step {compile1:.1f}s, {dt1 / steps * 1e3:.1f} ms/step, {batch * steps / dt1:.1f} windows/s")
 
-    pr, o2 = params["refine"], opt.init(params["refine"])
+    pr, o2 = params["refine"], opt2.init(params["refine"])
     (pr, o2, _), compile2 = timed(step2, pr, o2, pc, H, Y)
     t0 = time.perf_counter()
     for _ in range(steps):

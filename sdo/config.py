@@ -87,6 +87,9 @@ class PredictorConfig(Strict):
     refine_hidden: int = 1024
     time_dim: int = 256
     dropout: float = 0.0
+    # zero-initialised refiner output layer: the refiner starts from (a shrunk copy of) the coarse
+    # future and learns corrections to it (sdo/model/refiner.py)
+    refine_zero_init: bool = True
     # express each window relative to its last history frame's root x, y (translation invariance in
     # the ground plane; see sdo.model.windows.anchor_windows). The predicted target gets it added back.
     anchor_xy: bool = True
@@ -101,6 +104,12 @@ class PredictorTrainConfig(Strict):
     eval_every: int = 500
     patience: int = 10  # evaluations without held-out improvement before early stop
     heldout_fraction: float = 0.1
+    # Cross-fitting: this fraction of the *training* windows (contiguous leak-free blocks per clip) is
+    # kept away from stage 1 and is the refiner's training set in stage 2, so the refiner learns to
+    # correct the coarse errors of windows the Transformer has not memorised. 0 = both stages train on
+    # all training windows (a Transformer that overfits leaves the refiner nothing real to correct).
+    refine_fraction: float = 0.3
+    refine_learning_rate: float | None = None  # stage 2's learning rate (None: learning_rate)
     checkpoint_every: int = 1000
     max_grad_norm: float = 1.0
 

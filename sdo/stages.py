@@ -84,7 +84,8 @@ def run_dataset(ctx: RunContext) -> dict:
 def run_pretrain(ctx: RunContext) -> dict:
     """Two-stage predictor pretraining (Eqs. 7-8) on the pretraining role's windows."""
     from sdo.model.train import PredictorBundle, param_count, train_predictor
-    from sdo.model.windows import anchor_of, clip_states, make_windows, split_windows, window_counts, window_state_stats
+    from sdo.model.windows import (anchor_of, clip_states, make_windows, refine_split, split_windows,
+                                   window_counts, window_state_stats)
 
     ds = load_dataset(ctx)
     mcfg, tcfg = ctx.cfg.model, ctx.cfg.train
@@ -97,12 +98,17 @@ def run_pretrain(ctx: RunContext) -> dict:
     tr, ho = split_windows(counts, tcfg.heldout_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut)
     if len(tr) == 0:
         raise RunFailed("pretraining corpus gives no training windows")
+    tr1, tr2 = refine_split(counts, tr, tcfg.refine_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut)
+    if len(tr1) == 0 or len(tr2) == 0:
+        raise RunFailed(f"train.refine_fraction={tcfg.refine_fraction} leaves {len(tr1)} stage-1 and {len(tr2)} "
+                        "refiner windows; both must be non-empty")
 
     def log(step, d):
         ctx.log_metrics(step, d)
         ctx.progress(step, tcfg.coarse_steps + tcfg.refine_train_steps)
 
-    params, info = train_predictor(H[tr], Y[tr], H[ho], Y[ho], mcfg, tcfg, ctx.seed,
+    params, info = train_predictor(H[tr1], Y[tr1], H[ho], Y[ho], mcfg, tcfg, ctx.seed,
+                                   H_refine=H[tr2], Y_refine=Y[tr2],
                                    checkpoint=ctx.ckpt, log=log, should_stop=ctx.should_stop)
     if info.get("interrupted"):
         raise Interrupted()
@@ -272,7 +278,7 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
 
     from sdo.control.env import SDOParams
     from sdo.control.evaluate import evaluate
-    from sdo.control.ppo import policy_from_runner, restore_runner, serialize_runner, train_many
+    from sdo.control.ppo import policy_from_runner, restore_runner, serialize_policy, serialize_runner, train_many
 
     t_start = time.perf_counter()
     c0 = ctxs[0]
@@ -317,7 +323,7 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         if not all(math.isfinite(v) for v in ev.values()):
             results.append(RunFailed(f"evaluation produced non-finite values: {ev}"))
             continue
-        c.write_artifact("policy.msgpack", serialize_runner(jax.tree.map(lambda x: x[i], res.runner)))
+        c.write_artifact("policy.msgpack", serialize_policy(actor, stats, ppo))
         last = res.metrics[i][-1] if res.metrics[i] else {}
         out = dict(ev)
         out.update(total_timesteps=int(total * ppo.num_envs * ppo.num_steps), updates=int(total),

@@ -17,7 +17,8 @@ from control_fixtures import SITES, ramp_qpos, tiny_layout, tiny_model, tiny_xml
 from sdo.config import EnvConfig, MimicConfig, PPOConfig, SDOConfig  # noqa: E402
 from sdo.control.env import ImitationEnv, PriorArrays, SDOParams, kinematic_reference  # noqa: E402
 from sdo.control.evaluate import evaluate  # noqa: E402
-from sdo.control.ppo import make_train, policy_from_runner, restore_runner, serialize_runner, train_many  # noqa: E402
+from sdo.control.ppo import (_derived, load_policy, make_train, policy_from_runner, restore_runner,  # noqa: E402
+                             serialize_policy, serialize_runner, train_many)
 from sdo.control.rollout_plot import plot_rollout, rollout  # noqa: E402
 
 CHUNK = 5
@@ -120,7 +121,14 @@ def test_checkpoint_resume_is_bit_identical(setup, sdo_run):
     assert sorted(saved) == [CHUNK, 2 * CHUNK]
     template = jax.eval_shape(jax.vmap(trainer.init, in_axes=(0, None)), jnp.stack([K0, K1]), params["prior"])
     restored = restore_runner(template, saved[CHUNK])
-    assert _equal(restored, sdo_run.runner)  # the first chunk equals a separate 5-update run
+    # the first chunk equals a separate 5-update run in everything a checkpoint keeps (derived physics
+    # fields are left out and restored as zeros; the next step recomputes them)
+    kept = [(p, x) for p, x in jax.tree_util.tree_flatten_with_path(restored)[0] if not _derived(p)]
+    ref = [x for p, x in jax.tree_util.tree_flatten_with_path(sdo_run.runner)[0] if not _derived(p)]
+    assert len(kept) == len(ref) and all(np.array_equal(np.asarray(a), np.asarray(b)) for (_, a), b in zip(kept, ref))
+    assert any(_derived(p) for p, _ in jax.tree_util.tree_flatten_with_path(restored)[0])
+    full_bytes = sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(sdo_run.runner))
+    assert len(saved[CHUNK]) < 0.5 * full_bytes  # the derived fields are most of an env state
     resumed = _train(setup, "prior", [FORMAL, UNGATED], [K0, K1], n=2 * CHUNK, runner=restored)
     assert _equal(resumed.runner, full.runner)
     for i in range(2):
@@ -129,6 +137,15 @@ def test_checkpoint_resume_is_bit_identical(setup, sdo_run):
             assert all(np.array_equal(ra[k], rb[k], equal_nan=True) for k in ra if k != "train/sps")
     with pytest.raises(ValueError, match="restore_runner"):
         restore_runner(template, serialize_runner(_run(sdo_run.runner, 0)))
+
+
+def test_policy_file_roundtrip_and_refusal(sdo_run):
+    actor, stats = policy_from_runner(sdo_run.runner, 1)
+    cfg = PPOConfig(hidden=[16, 16])
+    got, st, meta = load_policy(serialize_policy(actor, stats, cfg))
+    assert _equal(got, actor) and _equal(st, stats) and meta["hidden"] == [16, 16]
+    with pytest.raises(ValueError, match="not a readable policy file"):
+        load_policy(b"garbage", "runs/x/artifacts/policy.msgpack")
 
 
 def test_nan_physics_fails_run_with_reason(setup):

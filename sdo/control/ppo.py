@@ -40,7 +40,7 @@ from sdo.control.env import EnvParams, ImitationEnv, SDOParams
 
 __all__ = [
     "RunningStats", "RunnerState", "make_train", "train_many", "TrainResult", "serialize_runner",
-    "restore_runner", "policy_from_runner", "actor_mean", "normalize_obs", "NAN_FAILURE_FRACTION",
+    "restore_runner", "serialize_policy", "load_policy", "policy_from_runner", "actor_mean", "normalize_obs", "NAN_FAILURE_FRACTION",
 ]
 
 NAN_FAILURE_FRACTION = 0.5  # a run fails when more than this fraction of its episodes ended in NaN physics
@@ -311,27 +311,85 @@ def make_train(cfg: PPOConfig, env: ImitationEnv) -> Trainer:
 
 
 # --------------------------------------------------------------------------------- checkpoints
+# Fields of mjx.Data that the next ``mjx.step`` reads (integration state and inputs); every other field
+# (kinematics, inertia, contacts, constraint arrays: ~97 % of the env state's bytes) is recomputed by
+# that step from these before anything reads it, so checkpoints leave them out and a restore fills
+# zeros -- the resumed run is bit-identical (tests/test_control_ppo.py checks it).
+_DATA_KEEP = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "ctrl",
+              "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos", "mocap_quat", "userdata")
+
+
+def _derived(path) -> bool:
+    """True for a leaf of ``env_state.data`` that is not in ``_DATA_KEEP``."""
+    names = [getattr(k, "name", getattr(k, "key", None)) for k in path]
+    if "env_state" not in names or "data" not in names:
+        return False
+    i = names.index("data")
+    return i + 1 < len(names) and names[i + 1] not in _DATA_KEEP
+
+
 def serialize_runner(runner: RunnerState) -> bytes:
-    """The whole runner pytree (params, optimiser, normalisers, env states, rng, update) as bytes."""
-    leaves = jax.tree_util.tree_leaves(runner)
-    return serialization.msgpack_serialize({str(i): np.asarray(x) for i, x in enumerate(leaves)})
+    """The runner pytree (params, optimiser, normalisers, env states, rng, update) as bytes, without
+    the env states' derived physics fields (see ``_DATA_KEEP``)."""
+    flat = jax.tree_util.tree_flatten_with_path(runner)[0]
+    return serialization.msgpack_serialize(
+        {str(i): np.asarray(x) for i, (path, x) in enumerate(flat) if not _derived(path)})
 
 
 def restore_runner(template: Any, data: bytes) -> RunnerState:
     """Inverse of :func:`serialize_runner`; ``template`` is any pytree of the same structure (e.g.
-    ``jax.eval_shape`` of the init). Raises ValueError on a structure, shape or dtype mismatch."""
-    leaves, treedef = jax.tree_util.tree_flatten(template)
+    ``jax.eval_shape`` of the init). Derived physics fields come back as zeros (recomputed by the next
+    step). Raises ValueError on a structure, shape or dtype mismatch."""
+    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     d = serialization.msgpack_restore(data)
-    if len(d) != len(leaves):
-        raise ValueError(f"sdo/control/ppo.py restore_runner: checkpoint has {len(d)} leaves, expected {len(leaves)}")
+    expect = sum(not _derived(path) for path, _ in flat)
+    if len(d) != expect:
+        raise ValueError(f"sdo/control/ppo.py restore_runner: checkpoint has {len(d)} leaves, expected {expect}")
     out = []
-    for i, t in enumerate(leaves):
+    for i, (path, t) in enumerate(flat):
+        if _derived(path):
+            out.append(jnp.zeros(t.shape, t.dtype))
+            continue
+        if str(i) not in d:
+            raise ValueError(f"sdo/control/ppo.py restore_runner: leaf {i} ({jax.tree_util.keystr(path)}) missing")
         x = np.asarray(d[str(i)])
         if x.shape != tuple(t.shape) or x.dtype != np.dtype(t.dtype):
             raise ValueError(f"sdo/control/ppo.py restore_runner: leaf {i} is {x.shape}/{x.dtype}, "
                              f"expected {tuple(t.shape)}/{np.dtype(t.dtype)}")
         out.append(jnp.asarray(x))
     return jax.tree_util.tree_unflatten(treedef, out)
+
+
+POLICY_FORMAT = "sdo.policy/1"
+
+
+def serialize_policy(actor_params, obs_stats: RunningStats, cfg: PPOConfig) -> bytes:
+    """What the evaluator needs of a trained run: actor parameters, frozen observation statistics and
+    the network settings (a few MB, unlike the whole runner)."""
+    tree = {"format": POLICY_FORMAT, "hidden": list(cfg.hidden), "activation": cfg.activation,
+            "normalize_obs": bool(cfg.normalize_obs),
+            "actor": jax.tree.map(np.asarray, actor_params),
+            "obs_stats": {"mean": np.asarray(obs_stats.mean), "var": np.asarray(obs_stats.var),
+                          "count": np.asarray(obs_stats.count)}}
+    return serialization.msgpack_serialize(tree)
+
+
+def load_policy(data: bytes, where: str = "policy") -> tuple[Any, RunningStats, dict]:
+    """Inverse of :func:`serialize_policy`: (actor params, obs stats, settings); ValueError if unreadable."""
+    try:
+        tree = serialization.msgpack_restore(data)
+        fmt = tree["format"]
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"{where}: not a readable policy file ({type(e).__name__}: {e})") from None
+    if fmt != POLICY_FORMAT:
+        raise ValueError(f"{where}: format {fmt!r}, expected {POLICY_FORMAT!r}")
+    layers = tree["actor"]
+    layers = [layers[k] for k in sorted(layers, key=int)] if isinstance(layers, dict) else list(layers)
+    actor = [{"w": jnp.asarray(la["w"]), "b": jnp.asarray(la["b"])} for la in layers]
+    st = tree["obs_stats"]
+    stats = RunningStats(jnp.asarray(st["mean"]), jnp.asarray(st["var"]), jnp.asarray(st["count"]))
+    return actor, stats, {"hidden": list(tree["hidden"]), "activation": tree["activation"],
+                          "normalize_obs": bool(tree["normalize_obs"])}
 
 
 def policy_from_runner(runner: RunnerState, index: int | None = None) -> tuple[Any, RunningStats]:

@@ -24,7 +24,11 @@ Update (deterministic DDIM, no noise), for s = S, S-1, ..., 1 with ``a = alpha_b
     x_{s-1} = sqrt(a') * x0_hat + sqrt(1 - a') * eps_hat
 
 and the refined future is ``X_hat = x_0`` (``a'`` = alpha_bar(0) = 1 at the last step, so
-``x_0 = x0_hat``). The loop is a ``jax.lax.scan`` with shared weights. Training (Eq. 8) backpropagates
+``x_0 = x0_hat``). With ``v = 0`` each step maps ``x_s`` to ``cos(theta_s - theta_{s-1}) x_s``
+(``alpha_bar = cos^2 theta``), so the loop returns a slightly shrunk copy of C (x 0.94 for S = 20):
+``PredictorConfig.refine_zero_init`` (default on) zero-initialises ``v_phi``'s output layer so the
+refiner *starts* from the coarse future and learns corrections to it, instead of starting from a
+random re-prediction (with a random head the first step, at alpha_bar(S) ~ 1e-4, all but discards C). The loop is a ``jax.lax.scan`` with shared weights. Training (Eq. 8) backpropagates
 ``||X_hat - Y||_F^2 / (M D)`` through the unrolled loop, with the Transformer frozen.
 """
 from __future__ import annotations
@@ -74,7 +78,9 @@ class RefineNet(nn.Module):
             g = nn.LayerNorm(name=f"block_{i}_norm")(h)
             g = nn.Dense(c.refine_hidden, name=f"block_{i}_out")(nn.gelu(nn.Dense(c.refine_hidden, name=f"block_{i}_in")(g)))
             h = h + g
-        return nn.Dense(self.state_dim, name="out_proj")(nn.LayerNorm(name="out_norm")(h))
+        # zero-initialised correction head (our choice, see the module docstring): v = 0 at the start
+        init = nn.initializers.zeros if c.refine_zero_init else nn.initializers.lecun_normal()
+        return nn.Dense(self.state_dim, name="out_proj", kernel_init=init)(nn.LayerNorm(name="out_norm")(h))
 
 
 def refine(net: RefineNet, params, C, z, steps: int):

@@ -169,15 +169,16 @@ def param_count(cfg: PredictorConfig, state_dim: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------- training
-def _optimizer(tc: PredictorTrainConfig):
+def _optimizer(tc: PredictorTrainConfig, stage: int = 1):
+    lr = tc.learning_rate if stage == 1 or tc.refine_learning_rate is None else tc.refine_learning_rate
     return optax.chain(optax.clip_by_global_norm(tc.max_grad_norm),
-                       optax.adamw(tc.learning_rate, weight_decay=tc.weight_decay))
+                       optax.adamw(lr, weight_decay=tc.weight_decay))
 
 
 @functools.lru_cache(maxsize=8)
 def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
     coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
-    opt = _optimizer(tc)
+    opt, opt2 = _optimizer(tc, 1), _optimizer(tc, 2)
 
     def l1(p, H, Y):
         C, _ = coarse_net.apply({"params": p}, H)
@@ -197,7 +198,7 @@ def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
     @jax.jit
     def step2(pr, o, pc, H, Y):
         loss, g = jax.value_and_grad(l2)(pr, pc, H, Y)
-        u, o = opt.update(g, o, pr)
+        u, o = opt2.update(g, o, pr)
         return optax.apply_updates(pr, u), o, loss
 
     @jax.jit
@@ -214,7 +215,7 @@ def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
         C, _ = coarse_net.apply({"params": pc}, H)
         return jnp.sum(jnp.mean((C - Y) ** 2, axis=(1, 2)) * w)
 
-    return opt, step1, step2, sse, sse_coarse
+    return opt, opt2, step1, step2, sse, sse_coarse
 
 
 def _eval(fn, H, Y, chunk, *params, refined: bool):
@@ -252,6 +253,7 @@ def _as_windows(H, Y, cfg: PredictorConfig, name: str):
 def train_predictor(
     H_train, Y_train, H_val, Y_val,
     model_cfg: PredictorConfig, train_cfg: PredictorTrainConfig, seed: int, *,
+    H_refine=None, Y_refine=None,
     checkpoint: Any = None,
     log: Callable[[int, dict], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
@@ -265,6 +267,8 @@ def train_predictor(
     ``pretrain/heldout_refined_mse`` (coarse vs refined on the same held-out windows). Stage-2 steps
     are logged after the stage-1 steps (global step = coarse_steps + step). ``should_stop()`` is polled
     every step; when it returns True the state is checkpointed and ``info["interrupted"]`` is True.
+    ``H_refine, Y_refine``: the refiner's own training windows (cross-fitting, see
+    ``sdo.model.windows.refine_split``); by default stage 2 trains on ``H_train, Y_train``.
     """
     check_config(model_cfg)
     tc = train_cfg
@@ -276,19 +280,27 @@ def train_predictor(
         H_val, Y_val = _as_windows(H_val, Y_val, model_cfg, "held-out")
         if H_val.shape[2] != H_train.shape[2]:
             raise ValueError("train_predictor: held-out and training windows differ in state dimension")
+    if H_refine is None:
+        H_refine, Y_refine = H_train, Y_train
+    else:
+        H_refine, Y_refine = _as_windows(H_refine, Y_refine, model_cfg, "refiner")
+        if len(H_refine) == 0 or H_refine.shape[2] != H_train.shape[2]:
+            raise ValueError("train_predictor: refiner windows must be non-empty and match the training windows' D")
     D = int(H_train.shape[2])
-    opt, step1, step2, sse, sse_coarse = _step_fns(model_cfg, tc, D)
+    opt, opt2, step1, step2, sse, sse_coarse = _step_fns(model_cfg, tc, D)
     log = log or (lambda step, d: None)
     should_stop = should_stop or (lambda: False)
 
     sub = np.sort(np.random.default_rng([seed, 99]).permutation(len(H_train))[:EVAL_TRAIN_MAX])
     H_tr_eval, Y_tr_eval = H_train[sub], Y_train[sub]
+    sub2 = np.sort(np.random.default_rng([seed, 98]).permutation(len(H_refine))[:EVAL_TRAIN_MAX])
+    H_rf_eval, Y_rf_eval = H_refine[sub2], Y_refine[sub2]
 
     p0 = init_params(model_cfg, D, seed)
     state = {
         "stage": 1, "step": 0,
         "coarse": p0["coarse"], "refine": p0["refine"],
-        "opt1": opt.init(p0["coarse"]), "opt2": opt.init(p0["refine"]),
+        "opt1": opt.init(p0["coarse"]), "opt2": opt2.init(p0["refine"]),
         "best_1": p0["coarse"], "best_2": p0["refine"], "best_loss": np.float64(np.inf), "bad": 0, "stopped_early_1": False,
         "stopped_early_2": False, "steps_1": 0, "steps_2": 0,
         "best_loss_1": np.float64(np.inf), "best_loss_2": np.float64(np.inf),
@@ -320,7 +332,7 @@ def train_predictor(
                 hv = _eval(sse_coarse, H_val, Y_val, EVAL_CHUNK, state["coarse"], refined=False)
                 metrics["pretrain/coarse_heldout"] = hv
         else:
-            metrics["pretrain/refine_train"] = _eval(sse, H_tr_eval, Y_tr_eval, EVAL_CHUNK, state["coarse"],
+            metrics["pretrain/refine_train"] = _eval(sse, H_rf_eval, Y_rf_eval, EVAL_CHUNK, state["coarse"],
                                                      state["refine"], refined=True)[1]
             if has_val:
                 c, hv = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], refined=True)
@@ -340,8 +352,9 @@ def train_predictor(
                 save()
                 return _params_of(state), {"interrupted": True, "stage": state["stage"], "step": state["step"],
                                            "resumed_from": resumed_from}
-            idx = np.random.default_rng([seed, stage, state["step"]]).integers(0, len(H_train), tc.batch_size)
-            H, Y = H_train[idx], Y_train[idx]
+            Hs, Ys = (H_train, Y_train) if stage == 1 else (H_refine, Y_refine)
+            idx = np.random.default_rng([seed, stage, state["step"]]).integers(0, len(Hs), tc.batch_size)
+            H, Y = Hs[idx], Ys[idx]
             if stage == 1:
                 state["coarse"], state["opt1"], _ = step1(state["coarse"], state["opt1"], H, Y)
             else:
@@ -371,7 +384,7 @@ def train_predictor(
         save()
 
     info = {"interrupted": False, "resumed_from": resumed_from, "state_dim": D,
-            "n_train": int(len(H_train)), "n_heldout": int(len(H_val)) if has_val else 0,
+            "n_train": int(len(H_train)), "n_refine_train": int(len(H_refine)), "n_heldout": int(len(H_val)) if has_val else 0,
             "coarse_steps_run": int(state["steps_1"]), "refine_steps_run": int(state["steps_2"]),
             "coarse_stopped_early": bool(state["stopped_early_1"]), "refine_stopped_early": bool(state["stopped_early_2"]),
             "wall_s": time.perf_counter() - t0}

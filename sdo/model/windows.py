@@ -146,6 +146,25 @@ def split_windows(
     return cat(train), cat(held)
 
 
+def refine_split(
+    counts: Sequence[int], train: np.ndarray, fraction: float, seed: int, n_hist: int = 3, n_fut: int = 30
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cross-fitting split of the training windows ``train`` into (stage-1, refiner) index arrays.
+
+    A second :func:`split_windows` with ``fraction`` (its blocks drawn from ``seed + 7919``) marks one
+    contiguous block per clip for the refiner; the windows that share frames with such a block are
+    dropped from both sets, so no frame of a refiner window is seen by stage 1. ``fraction = 0``
+    gives ``(train, train)``: both stages on all training windows.
+    """
+    train = np.asarray(train, np.int64)
+    if fraction == 0.0:
+        return train, train
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"refine_split: refine_fraction must be in [0, 1), got {fraction}")
+    keep1, block = split_windows(counts, fraction, seed + 7919, n_hist, n_fut)
+    return np.intersect1d(train, keep1), np.intersect1d(train, block)
+
+
 def anchor_windows(H, Y, anchor: Sequence[int]):
     """Express physical windows relative to the last history frame in the ``anchor`` dimensions.
 
