@@ -34,11 +34,11 @@ TRITON = "--xla_gpu_triton_gemm_any=true"
 # name: (mode, batch, solver_iterations, ls_iterations, xla_flags, extra)
 CONFIGS = {
     "env_b20480_i4l4": ("env", 20480, 4, 4, "", {}),
-    "phys_b20480_i4l4": ("physics", 20480, 4, 4, "", {}),
-    "peer_brax_humanoid": ("peer", 2048, 0, 0, "", {}),
-    "ppo_n10_i4l4": ("ppo", 2048, 4, 4, "", {"n_runs": 10}),
-    "env_b20480_i4l4_triton": ("env", 20480, 4, 4, TRITON, {}),
     "env_b20480_i2l2": ("env", 20480, 2, 2, "", {}),
+    "phys_b20480_i4l4": ("physics", 20480, 4, 4, "", {}),
+    "ppo_n10_i4l4": ("ppo", 2048, 4, 4, "", {"n_runs": 10}),
+    "peer_brax_humanoid": ("peer", 2048, 0, 0, "", {}),
+    "env_b20480_i4l4_triton": ("env", 20480, 4, 4, TRITON, {}),
     "env_b20480_i1l2": ("env", 20480, 1, 2, "", {}),
     "env_b2048_i4l4": ("env", 2048, 4, 4, "", {}),
     "env_b40960_i4l4": ("env", 40960, 4, 4, "", {}),

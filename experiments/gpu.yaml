@@ -25,8 +25,11 @@ stages:
     inputs: {data: data}
     seed: 0
     model: {}   # Table 1 at full size (61.6M parameters)
+    # the refiner trains on its own 30 % of the training windows (cross-fitting: windows the
+    # Transformer never saw), at a 10x lower learning rate; both stages stop early on held-out loss
     train: {batch_size: 256, learning_rate: 2.0e-4, coarse_steps: 1000, refine_train_steps: 400,
-            eval_every: 200, patience: 5, checkpoint_every: 500}
+            refine_fraction: 0.3, refine_learning_rate: 2.0e-5,
+            eval_every: 100, patience: 5, checkpoint_every: 500}
     resources: {num_gpus: 1}
 
   - kind: calibration
@@ -37,19 +40,21 @@ stages:
   - kind: validation
     name: validation
     inputs: {data: data, calibration: calibration}
+    # a coarse sweep of the agreement temperature (the gate a = exp(-d/tau_distance) was closed at
+    # tau_distance = 0.5 in the first GPU round: an early policy is d ~ 10 from the prior's target)
     ppo: {total_timesteps: 2048000, checkpoint_every: 5}
-    grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [0.5, 2.0]}
+    grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [0.5, 4.0, 16.0]}
     seeds: [0, 1, 2]
-    lock_file: locks/paper-eq23.json   # frozen: Eq. 23 (no GPU time for the sweep this round)
-    resources: {num_gpus: 1, group_size: 6}
+    lock_file: store:locks/gpu-validation.json
+    resources: {num_gpus: 1, group_size: 9}
 
   - kind: diagnostic
     name: diagnostic
     inputs: {data: data, calibration: calibration, lock: validation}
     ppo: {total_timesteps: 2048000, checkpoint_every: 5}
     conditions: [baseline, ungated, sdo]
-    seeds: [0]
-    resources: {num_gpus: 1, group_size: 3}
+    seeds: [0, 1, 2]
+    resources: {num_gpus: 1, group_size: 9}
 
   - kind: formal
     name: formal

@@ -165,6 +165,7 @@ def run_calibration(ctx: RunContext) -> dict:
     val = ds.role("validation")
     table = energy_error_table(val, ds.layout, bundle, cal, 2.0, ccfg)
     ctx.write_artifact("spearman.csv", table.to_csv(index=False), log=True)
+    unseen = unseen_clip_mse(val, bundle)
     ctx.progress(3, 4)
     c = bundle.cfg
     rows = []
@@ -176,8 +177,26 @@ def run_calibration(ctx: RunContext) -> dict:
     ctx.progress(4, 4)
     return {"n_windows": int(cal.n_windows), "lat_q50": float(cal.lat_q50), "lat_q95": float(cal.lat_q95),
             "ref_q50": float(cal.ref_q50), "ref_q95": float(cal.ref_q95), "priors": priors,
-            "calibration_sha256": shas["cal"],
+            "calibration_sha256": shas["cal"], **unseen,
             "spearman": json.loads(table.to_json(orient="records"))}
+
+
+def unseen_clip_mse(clips, bundle) -> dict:
+    """Coarse vs refined future MSE (normalised state, Eqs. 7-8) on all windows of clips the predictor
+    never saw (the validation clips): a test set that neither training stage used for early stopping."""
+    from sdo.model.train import predict_chunked
+    from sdo.model.windows import anchor_of, clip_states, make_windows
+
+    c = bundle.cfg
+    states = [clip_states(t, t.name) for t in clips]
+    H, Y = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std, anchor=anchor_of(c))
+    if len(H) == 0:
+        return {}
+    out = predict_chunked(bundle.params, c, H)
+    return {"unseen_windows": int(len(H)),
+            "unseen_coarse_mse": float(np.mean((out["coarse"] - Y) ** 2)),
+            "unseen_refined_mse": float(np.mean((out["refined"] - Y) ** 2)),
+            "unseen_hold_last_mse": float(np.mean((H[:, -1:, :] - Y) ** 2))}
 
 
 def prior_filename(name: str) -> str:

@@ -6,6 +6,7 @@ from sdo.config import PredictorConfig, PredictorTrainConfig
 from sdo.model import (
     PredictorBundle, make_windows, param_count, predict, split_windows, state_stats, train_predictor, window_counts,
 )
+from sdo.model.windows import refine_split
 
 TINY = PredictorConfig(n_hist=3, n_fut=8, d_model=32, heads=2, enc_layers=1, dec_layers=1, ff_dim=64, latent_dim=16,
                        latent_hidden=32, refine_steps=4, refine_blocks=2, refine_hidden=64, time_dim=16)
@@ -89,6 +90,41 @@ def test_windows_never_cross_clips_and_split_does_not_leak():
     assert np.array_equal(split_windows(counts, 0.2, 3, 3, 8)[1], ho)
     with pytest.raises(ValueError, match="state dimensions"):
         make_windows([np.zeros((20, 2)), np.zeros((20, 3))], 3, 8)
+
+
+def test_refine_split_is_disjoint_and_frame_clean():
+    clips = [np.arange(120 * 2, dtype=float).reshape(120, 2), 1000 + np.arange(150 * 2, dtype=float).reshape(150, 2)]
+    H, Y = make_windows(clips, 3, 8)
+    full = np.concatenate([H, Y], axis=1)[..., 0]
+    counts = window_counts(clips, 3, 8)
+    tr, ho = split_windows(counts, 0.1, seed=0, n_hist=3, n_fut=8)
+    s1, s2 = refine_split(counts, tr, 0.3, seed=0, n_hist=3, n_fut=8)
+    assert len(s1) > 0 and len(s2) > 0
+    assert set(s1) <= set(tr) and set(s2) <= set(tr) and not set(s1) & set(s2)
+    frames = lambda idx: {float(f) for f in full[idx].ravel()}  # noqa: E731
+    assert not frames(s1) & frames(s2)  # the refiner's windows share no frame with stage 1's
+    assert not frames(s2) & frames(ho)
+    a, b = refine_split(counts, tr, 0.0, seed=0)
+    assert np.array_equal(a, tr) and np.array_equal(b, tr)
+    with pytest.raises(ValueError, match="refine_fraction"):
+        refine_split(counts, tr, 1.5, seed=0)
+
+
+def test_zero_init_refiner_starts_from_the_coarse_future(data):
+    import jax.numpy as jnp
+
+    from sdo.model.refiner import cosine_alpha_bar
+    from sdo.model.train import init_params
+
+    H = data["H"][:4]
+    p0 = init_params(TINY, NQ + NV, 0)
+    out = predict(p0, TINY, H)
+    th = jnp.arccos(jnp.sqrt(cosine_alpha_bar(TINY.refine_steps)))  # alpha_bar = cos^2(theta)
+    shrink = float(jnp.prod(jnp.cos(jnp.diff(th))))
+    np.testing.assert_allclose(np.asarray(out["refined"]), shrink * np.asarray(out["coarse"]), rtol=1e-4, atol=1e-5)
+    rnd = predict(init_params(TINY.model_copy(update=dict(refine_zero_init=False)), NQ + NV, 0),
+                  TINY.model_copy(update=dict(refine_zero_init=False)), H)
+    assert not np.allclose(np.asarray(rnd["refined"]), shrink * np.asarray(rnd["coarse"]), atol=1e-3)
 
 
 def test_shapes_and_refiner_deterministic(data, trained):
