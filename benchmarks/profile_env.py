@@ -119,6 +119,10 @@ def worker(args) -> dict:
             walls.append(time.perf_counter() - t0)
         out["sps"] = batch * K / min(walls)
         out["walls_s"] = walls
+        if mode == "env":  # physics health under random actions: the last step's NaN / termination rate
+            out["nan_rate"] = float(jnp.mean(y.metrics["nan"]))
+            out["terminated_rate"] = float(jnp.mean(y.metrics["terminated"]))
+            out["mimic_reward_mean"] = float(jnp.mean(y.metrics["mimic"]))
         out["k"] = K
     else:
         from sdo.control.ppo import make_train, train_many
