@@ -221,21 +221,24 @@ def main(argv=None) -> dict:
 
     dev = jax.devices()[0]
     ours = measure_ours(args)
-    if args.no_peer:
-        peer, reason, peer_info = None, "skipped (--no-peer)", {}
-    else:
-        peer, reason, peer_info = measure_peer(args)
     b, s = ours["out"]["baseline"], ours["out"]["sdo"]
     result = dict(
         baseline_sps=b["sps"], sdo_sps=s["sps"],
         baseline_sps_per_run=b["sps"] / args.n_runs, sdo_sps_per_run=s["sps"] / args.n_runs,
         sdo_overhead=(b["sps"] / s["sps"] - 1.0) if s["sps"] else None,
-        peer_sps=peer, peer_reason=reason, peer=peer_info,
+        peer_sps=None, peer_reason="not measured yet (the peer runs after ours)", peer={},
         device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", n_runs=args.n_runs,
         settings=dict(ours["settings"], tiny=args.tiny), details=ours["out"],
         versions=dict(jax=jax.__version__, python=platform.python_version()),
         measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
+    _atomic_write_json(args.out, result)  # ours first: a call that ends during the peer keeps it
+    print(json.dumps({k: result[k] for k in ("baseline_sps", "sdo_sps", "device", "n_runs")}), flush=True)
+    if args.no_peer:
+        peer, reason, peer_info = None, "skipped (--no-peer)", {}
+    else:
+        peer, reason, peer_info = measure_peer(args)
+    result.update(peer_sps=peer, peer_reason=reason, peer=peer_info)
     _atomic_write_json(args.out, result)
     print(json.dumps({k: result[k] for k in ("baseline_sps", "sdo_sps", "peer_sps", "device", "n_runs")}, indent=1))
     return result

@@ -29,6 +29,12 @@ echo "stage wall: $(( $(date +%s) - T0 )) s" | tee "$OUT/wall.txt"
 (cd $STORE && tar --exclude='*/checkpoints/*' --exclude='predictor.msgpack' --exclude='dataset.npz' -czf "$OUT/store.tar.gz" runs)
 ls -la "$OUT"
 if [ "${2:-}" = "bench" ]; then
-  timeout "${BENCH_TIMEOUT:-240}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 3 \
-    --out "$OUT/ppo_throughput.json" 2>&1 | tail -25
+  # our PPO (10 vmapped runs, the paper's per-run config) at the study's solver settings and at
+  # fewer solver iterations, then the Brax peer; each writes its JSON as soon as it has numbers
+  timeout "${BENCH_TIMEOUT:-110}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 1 \
+    --repeats 1 --no-peer --out "$OUT/ppo_i4l4.json" 2>&1 | tail -4
+  timeout "${BENCH_TIMEOUT:-110}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 1 \
+    --repeats 1 --no-peer --solver-iterations 1 --ls-iterations 2 --out "$OUT/ppo_i1l2.json" 2>&1 | tail -4
+  timeout "${PEER_TIMEOUT:-170}" python3 benchmarks/profile_env.py --dataset data/dataset.npz --out "$OUT/profile_gpu.jsonl" \
+    --budget-s 170 --per-config-s 170 --only peer_brax_humanoid 2>&1 | tail -3
 fi

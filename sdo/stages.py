@@ -342,9 +342,15 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         if not all(math.isfinite(v) for v in ev.values()):
             results.append(RunFailed(f"evaluation produced non-finite values: {ev}"))
             continue
+        # the same evaluator (same seed, same starts) on a policy that always outputs zero torque: the
+        # floor a trained policy must clear
+        zero_actor = jax.tree.map(jnp.zeros_like, actor)
+        ev0 = evaluate(zero_actor, stats, env, env_params=env.params, seed=c.seed, activation=ppo.activation,
+                       normalize=ppo.normalize_obs, eval_cfg=c.cfg.eval)
         c.write_artifact("policy.msgpack", serialize_policy(actor, stats, ppo))
         last = res.metrics[i][-1] if res.metrics[i] else {}
         out = dict(ev)
+        out.update(zero_action_return=ev0["eval_return"], zero_action_episode_length=ev0["eval_episode_length"])
         out.update(total_timesteps=int(total * ppo.num_envs * ppo.num_steps), updates=int(total),
                    references=refs, sdo=sdo_vals[i], device=device, group_size=len(ctxs),
                    sps_aggregate=float(res.sps), compile_s=float(res.compile_s),
