@@ -40,20 +40,22 @@ def run(args) -> dict:
     from sdo.config import PredictorConfig, PredictorTrainConfig
     from sdo.data.dataset import MotionDataset
     from sdo.model.train import predict_chunked, train_predictor
-    from sdo.model.windows import (anchor_of, clip_states, make_windows, refine_split, split_windows,
+    from sdo.model.windows import (anchor_of, clip_groups, clip_states, make_windows, refine_split, split_windows,
                                    window_counts, window_state_stats)
 
     ds = MotionDataset.load(args.dataset)
     base = PredictorConfig(**(SMALL if args.size == "small" else {}))
-    states = [clip_states(t, t.name) for t in ds.role("pretrain")]
+    clips = ds.role("pretrain")
+    states = [clip_states(t, t.name) for t in clips]
+    groups = clip_groups([t.name for t in clips])  # a mirrored clip is split like its source
     anchor = anchor_of(base)
     mean, std = window_state_stats(states, base.n_hist, base.n_fut, anchor)
     H, Y = make_windows(states, base.n_hist, base.n_fut, mean, std, anchor=anchor)
     counts = window_counts(states, base.n_hist, base.n_fut)
-    tr, ho = split_windows(counts, 0.1, args.seed, base.n_hist, base.n_fut)
+    tr, ho = split_windows(counts, 0.1, args.seed, base.n_hist, base.n_fut, groups)
     vstates = [clip_states(t, t.name) for t in ds.role("validation")]
     Hv, Yv = make_windows(vstates, base.n_hist, base.n_fut, mean, std, anchor=anchor)
-    out = dict(dataset=args.dataset, size=args.size, seed=args.seed, device=str(jax.devices()[0]),
+    out = dict(dataset=args.dataset, n_pretrain_clips=len(clips), size=args.size, seed=args.seed, device=str(jax.devices()[0]),
                python=platform.python_version(), jax=jax.__version__, n_windows=int(len(H)),
                n_heldout=int(len(ho)), n_unseen=int(len(Hv)),
                unseen_clips=list(ds.roles.get("validation", ())),
@@ -64,11 +66,13 @@ def run(args) -> dict:
         "after": (dict(refine_zero_init=True), dict(refine_fraction=0.3, refine_learning_rate=args.lr / 10)),
     }
     for name, (mupd, tupd) in variants.items():
+        if args.variants and name not in args.variants:
+            continue
         mcfg = base.model_copy(update=mupd)
         tc = PredictorTrainConfig(batch_size=args.batch, learning_rate=args.lr, coarse_steps=args.coarse_steps,
                                   refine_train_steps=args.refine_steps, eval_every=args.eval_every, patience=5,
                                   **tupd)
-        t1, t2 = refine_split(counts, tr, tc.refine_fraction, args.seed, base.n_hist, base.n_fut)
+        t1, t2 = refine_split(counts, tr, tc.refine_fraction, args.seed, base.n_hist, base.n_fut, groups)
         t0 = time.perf_counter()
         params, info = train_predictor(H[t1], Y[t1], H[ho], Y[ho], mcfg, tc, args.seed, H_refine=H[t2], Y_refine=Y[t2])
         pv = predict_chunked(params, mcfg, Hv)
@@ -93,6 +97,7 @@ def main(argv=None):
     ap.add_argument("--coarse-steps", type=int, default=400)
     ap.add_argument("--refine-steps", type=int, default=300)
     ap.add_argument("--eval-every", type=int, default=25)
+    ap.add_argument("--variants", nargs="*", default=None, help="subset of: before after")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "refiner_ablation_cpu.json")
     args = ap.parse_args(argv)
     res = run(args)

@@ -84,8 +84,8 @@ def run_dataset(ctx: RunContext) -> dict:
 def run_pretrain(ctx: RunContext) -> dict:
     """Two-stage predictor pretraining (Eqs. 7-8) on the pretraining role's windows."""
     from sdo.model.train import PredictorBundle, param_count, train_predictor
-    from sdo.model.windows import (anchor_of, clip_states, make_windows, refine_split, split_windows,
-                                   window_counts, window_state_stats)
+    from sdo.model.windows import (anchor_of, clip_groups, clip_states, make_windows, refine_split,
+                                   split_windows, window_counts, window_state_stats)
 
     ds = load_dataset(ctx)
     mcfg, tcfg = ctx.cfg.model, ctx.cfg.train
@@ -95,10 +95,11 @@ def run_pretrain(ctx: RunContext) -> dict:
     mean, std = window_state_stats(states, mcfg.n_hist, mcfg.n_fut, anchor)
     H, Y = make_windows(states, mcfg.n_hist, mcfg.n_fut, mean, std, anchor=anchor)
     counts = window_counts(states, mcfg.n_hist, mcfg.n_fut)
-    tr, ho = split_windows(counts, tcfg.heldout_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut)
+    groups = clip_groups([t.name for t in clips])  # a mirrored clip is split like its source
+    tr, ho = split_windows(counts, tcfg.heldout_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut, groups)
     if len(tr) == 0:
         raise RunFailed("pretraining corpus gives no training windows")
-    tr1, tr2 = refine_split(counts, tr, tcfg.refine_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut)
+    tr1, tr2 = refine_split(counts, tr, tcfg.refine_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut, groups)
     if len(tr1) == 0 or len(tr2) == 0:
         raise RunFailed(f"train.refine_fraction={tcfg.refine_fraction} leaves {len(tr1)} stage-1 and {len(tr2)} "
                         "refiner windows; both must be non-empty")

@@ -110,6 +110,23 @@ def test_refine_split_is_disjoint_and_frame_clean():
         refine_split(counts, tr, 1.5, seed=0)
 
 
+def test_mirrored_clip_is_split_like_its_source():
+    from sdo.model.windows import clip_groups
+
+    names = ["walk", "run", "walk_mirror", "run_mirror"]
+    assert clip_groups(names) == ["walk", "run", "walk", "run"]
+    counts = [120, 150, 120, 150]
+    tr, ho = split_windows(counts, 0.1, seed=1, n_hist=3, n_fut=8, groups=clip_groups(names))
+    off = np.cumsum([0] + counts)
+    held = [set((ho[(ho >= off[i]) & (ho < off[i + 1])] - off[i]).tolist()) for i in range(4)]
+    assert held[0] == held[2] and held[1] == held[3] and held[0]
+    # without groups the mirror draws its own block (here: a different one)
+    _, ho2 = split_windows(counts, 0.1, seed=1, n_hist=3, n_fut=8)
+    assert set((ho2[(ho2 >= off[2]) & (ho2 < off[3])] - off[2]).tolist()) != held[0]
+    assert np.array_equal(split_windows(counts[:2], 0.1, 1, 3, 8)[1], split_windows(counts[:2], 0.1, 1, 3, 8,
+                                                                                   groups=names[:2])[1])
+
+
 def test_zero_init_refiner_starts_from_the_coarse_future(data):
     import jax.numpy as jnp
 

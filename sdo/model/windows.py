@@ -112,8 +112,14 @@ def make_windows(
     return np.concatenate(Hs).astype(dtype), np.concatenate(Ys).astype(dtype)
 
 
+def clip_groups(names: Sequence[str]) -> list[str]:
+    """Split groups of clips: a mirrored copy (``<name>_mirror``) belongs with its source clip."""
+    return [n[: -len("_mirror")] if n.endswith("_mirror") else n for n in names]
+
+
 def split_windows(
-    counts: Sequence[int], heldout_fraction: float, seed: int, n_hist: int = 3, n_fut: int = 30
+    counts: Sequence[int], heldout_fraction: float, seed: int, n_hist: int = 3, n_fut: int = 30,
+    groups: Sequence[Any] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic train / held-out split of the windows of :func:`make_windows`, by contiguous blocks.
 
@@ -122,14 +128,20 @@ def split_windows(
     windows is held out; its start is drawn from ``numpy.random.default_rng([seed, clip_index])``.
     The ``n_hist + n_fut - 1`` windows on each side of the block share frames with it and are dropped,
     so no frame of a held-out window appears in any training window. A clip too short to hold a block
-    and a clean gap (``n < 2 * gap + 2``) goes entirely to training. Returns index arrays into the
-    concatenated windows (train, heldout), both ascending.
+    and a clean gap (``n < 2 * gap + 2``) goes entirely to training. ``groups`` (one label per clip,
+    e.g. :func:`clip_groups`) makes clips of one group draw the same block (from the group's first
+    clip index), so a held-out block's mirror image is held out too instead of leaking into training.
+    Returns index arrays into the concatenated windows (train, heldout), both ascending.
     """
     if not 0.0 <= heldout_fraction < 1.0:
         raise ValueError(f"split_windows: heldout_fraction must be in [0, 1), got {heldout_fraction}")
     gap = n_hist + n_fut - 1
     train, held = [], []
     offset = 0
+    if groups is not None and len(groups) != len(counts):
+        raise ValueError(f"split_windows: {len(groups)} group labels for {len(counts)} clips")
+    first: dict = {}
+    key_of = [first.setdefault(g, i) for i, g in enumerate(groups)] if groups is not None else range(len(counts))
     for ci, n in enumerate(counts):
         idx = np.arange(offset, offset + n)
         offset += n
@@ -137,7 +149,7 @@ def split_windows(
         if k == 0 or n < 2 * gap + 2 or n - k - gap < 1:
             train.append(idx)
             continue
-        start = int(np.random.default_rng([seed, ci]).integers(0, n - k + 1))
+        start = int(np.random.default_rng([seed, key_of[ci]]).integers(0, n - k + 1))
         held.append(idx[start : start + k])
         keep = np.ones(n, bool)
         keep[max(0, start - gap) : start + k + gap] = False
@@ -147,7 +159,8 @@ def split_windows(
 
 
 def refine_split(
-    counts: Sequence[int], train: np.ndarray, fraction: float, seed: int, n_hist: int = 3, n_fut: int = 30
+    counts: Sequence[int], train: np.ndarray, fraction: float, seed: int, n_hist: int = 3, n_fut: int = 30,
+    groups: Sequence[Any] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Cross-fitting split of the training windows ``train`` into (stage-1, refiner) index arrays.
 
@@ -161,7 +174,7 @@ def refine_split(
         return train, train
     if not 0.0 < fraction < 1.0:
         raise ValueError(f"refine_split: refine_fraction must be in [0, 1), got {fraction}")
-    keep1, block = split_windows(counts, fraction, seed + 7919, n_hist, n_fut)
+    keep1, block = split_windows(counts, fraction, seed + 7919, n_hist, n_fut, groups)
     return np.intersect1d(train, keep1), np.intersect1d(train, block)
 
 
