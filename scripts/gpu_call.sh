@@ -22,13 +22,7 @@ for d in $STORE/runs/*/; do
     mkdir -p "$d/artifacts" && cp data/dataset.npz "$d/artifacts/dataset.npz"
   fi
 done
-T0=$(date +%s)
-timeout "${STAGE_TIMEOUT:-420}" python3 -m sdo.orchestrate.cli experiments/gpu.yaml --executor inprocess --no-mlflow \
-  --store $STORE/runs --only "$1" 2>&1 | grep -v "steps/s" | tail -60
-echo "stage wall: $(( $(date +%s) - T0 )) s" | tee "$OUT/wall.txt"
-(cd $STORE && tar --exclude='*/checkpoints/*' --exclude='predictor.msgpack' --exclude='dataset.npz' -czf "$OUT/store.tar.gz" runs)
-ls -la "$OUT"
-if [ "${2:-}" = "bench" ]; then
+run_bench() {
   # our PPO (10 vmapped runs, the paper's per-run config) at the study's solver settings and at
   # fewer solver iterations, then the Brax peer; each writes its JSON as soon as it has numbers
   timeout "${BENCH_TIMEOUT:-110}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 1 \
@@ -37,4 +31,12 @@ if [ "${2:-}" = "bench" ]; then
     --repeats 1 --no-peer --solver-iterations 1 --ls-iterations 2 --out "$OUT/ppo_i1l2.json" 2>&1 | tail -4
   timeout "${PEER_TIMEOUT:-170}" python3 benchmarks/profile_env.py --dataset data/dataset.npz --out "$OUT/profile_gpu.jsonl" \
     --budget-s 170 --per-config-s 170 --only peer_brax_humanoid 2>&1 | tail -3
-fi
+}
+if [ "${2:-}" = "bench" ] && [ -n "${BENCH_FIRST:-}" ]; then run_bench; fi
+T0=$(date +%s)
+timeout "${STAGE_TIMEOUT:-420}" python3 -m sdo.orchestrate.cli experiments/gpu.yaml --executor inprocess --no-mlflow \
+  --store $STORE/runs --only "$1" 2>&1 | grep -v "steps/s" | tail -60
+echo "stage wall: $(( $(date +%s) - T0 )) s" | tee "$OUT/wall.txt"
+(cd $STORE && tar --exclude='*/checkpoints/*' --exclude='predictor.msgpack' --exclude='dataset.npz' -czf "$OUT/store.tar.gz" runs)
+ls -la "$OUT"
+if [ "${2:-}" = "bench" ] && [ -z "${BENCH_FIRST:-}" ]; then run_bench; fi
