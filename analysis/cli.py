@@ -174,6 +174,8 @@ def report_main(argv: Sequence[str]) -> int:
     ap.add_argument("--study", help="study name (with --tables; default: the directory name)")
     ap.add_argument("--out", help="output directory (default reports/<study>)")
     ap.add_argument("--store", help="run store directory")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                    help="the spec overrides the runs were made with (as given to sdo-run --set)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--n-boot", type=int, default=10_000)
     ap.add_argument("--force", action="store_true", help="rebuild every figure and table")
@@ -194,7 +196,8 @@ def report_main(argv: Sequence[str]) -> int:
         else:
             if a.spec and not Path(a.spec).exists():
                 raise FileNotFoundError(f"{a.spec}: no such file")
-            res = build_report_from_spec(a.spec, a.out, a.store, experiment=a.experiment, **kw)
+            res = build_report_from_spec(a.spec, a.out, a.store, experiment=a.experiment,
+                                         overrides=a.overrides, **kw)
     except ReportSourceUnavailable as e:
         print(f"{where}: {e}", file=sys.stderr)
         return 2

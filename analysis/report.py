@@ -19,7 +19,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -591,12 +591,12 @@ def _render_index(study, artifacts, files, missing, paired, provenance, runs) ->
 # ----------------------------------------------------------------------------------- spec entry
 def build_report_from_spec(spec_path: str | os.PathLike | None, out_dir: str | os.PathLike | None = None,
                            store: str | os.PathLike | None = None, *, experiment: str | None = None,
-                           **kwargs: Any) -> ReportResult:
+                           overrides: Sequence[str] = (), **kwargs: Any) -> ReportResult:
     """Report for a study spec (or an MLflow experiment) via the run store.
 
     Contract with the engine (filled by the integrator): ``sdo.orchestrate.report_source.collect_study(
-    spec_path=..., store=..., experiment=...)`` returns ``(tables: StudyTables, study: str,
-    provenance: dict)``.  It is imported lazily, so ``analysis`` itself never imports the engine.
+    spec_path=..., store=..., experiment=..., overrides=...)`` returns ``(tables: StudyTables, study: str,
+    provenance: dict)``; ``overrides`` are the ``--set PATH=VALUE`` strings the runs were planned with.  It is imported lazily, so ``analysis`` itself never imports the engine.
     ``out_dir`` defaults to ``reports/<study>``.
     """
     try:
@@ -606,7 +606,7 @@ def build_report_from_spec(spec_path: str | os.PathLike | None, out_dir: str | o
             "study reports need sdo.orchestrate.report_source.collect_study (the run-store reader), "
             f"which is not available ({err}); use `sdo-report --tables DIR` or `sdo-report paired FILE.csv`"
         ) from None
-    got = collect_study(spec_path=spec_path, store=store, experiment=experiment)
+    got = collect_study(spec_path=spec_path, store=store, experiment=experiment, overrides=list(overrides))
     if isinstance(got, Mapping):
         tables, study, prov = got["tables"], got["study"], got.get("provenance", {})
     else:

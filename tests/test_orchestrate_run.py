@@ -235,3 +235,29 @@ def test_missing_stage_function_refused(tmp_path):
     if r.returncode == 2:  # sdo.stages absent (or incomplete): refused before anything is written
         assert r.stderr.startswith("no stage function registered for kind '")
         assert not (d / "runs").exists() and not (d / "mlflow.db").exists()
+
+
+def test_report_built_for_runs_made_with_overrides(tmp_path):
+    import pandas as pd
+
+    d = workdir(tmp_path)
+    over = ["sweep.grid.beta=[0.0,0.2]"]
+    r = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--no-mlflow", "--set", over[0],
+                "--report-dir", "rep", SDO_NO_REPORT="0")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "not built" not in r.stdout and (d / "rep" / "runs.csv").exists(), r.stdout
+    rows = pd.read_csv(d / "rep" / "runs.csv")
+    keys = {x.key for x in plan_of_with(d, over).runs if x.key}
+    assert len(rows) > 0 and set(rows["run_key"]) <= keys
+    assert {0.2} <= set(rows["beta"].dropna())  # the overridden sweep's runs, not the spec as written
+
+
+def plan_of_with(cwd, overrides, spec="pipeline.yaml"):
+    old = os.getcwd()
+    os.chdir(cwd)
+    try:
+        os.environ["SDO_CODE_VERSION"] = "test-cv"
+        return make_plan(load_study(spec, overrides), RunStore("runs"))
+    finally:
+        os.environ.pop("SDO_CODE_VERSION")
+        os.chdir(old)

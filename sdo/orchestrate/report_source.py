@@ -120,7 +120,8 @@ def _plan_for_store(study, rs: RunStore):
     return best
 
 
-def collect_study(spec_path: str | None = None, store: str | None = None, experiment: str | None = None):
+def collect_study(spec_path: str | None = None, store: str | None = None, experiment: str | None = None,
+                  overrides=()):
     """Return ``(StudyTables, study_name, provenance)`` for a spec (or an MLflow experiment)."""
     from analysis.report import StudyTables
 
@@ -128,7 +129,7 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
     if spec_path is None:
         return _collect_experiment(experiment, rs)
     try:
-        study = load_study(spec_path)
+        study = load_study(spec_path, list(overrides))
     except SpecError as e:  # one line, exit 2 in the CLI (no traceback)
         raise ValueError(str(e)) from None
     plan = _plan_for_store(study, rs)

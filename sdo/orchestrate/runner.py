@@ -264,13 +264,12 @@ def _build_report(spec_path, overrides, st: RunStore, report_dir) -> str:
     """Build the study report; return the one line to print (where it is, or why it is not there).
 
     ``analysis`` (pandas, matplotlib) is imported here only, so the engine stays import-light."""
-    if overrides:  # the report reader plans the spec as written: its run keys would not be this run's
-        return "report: not built (the report reader, sdo-report, cannot apply --set overrides)"
-    hint = f"sdo-report {spec_path} --store {st.root}"
+    hint = f"sdo-report {spec_path} --store {st.root}" + "".join(f" --set {o}" for o in overrides or ())
     try:
         from analysis.report import build_report_from_spec
 
-        res = build_report_from_spec(str(spec_path), out_dir=report_dir, store=str(st.root))
+        res = build_report_from_spec(str(spec_path), out_dir=report_dir, store=str(st.root),
+                                     overrides=list(overrides or ()))
     except Exception as e:  # noqa: BLE001 - the runs are done and safe in the store; the report is extra
         msg = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
         return f"report: not built ({type(e).__name__}{': ' + msg if msg else ''}); later: {hint}"
