@@ -1,0 +1,97 @@
+"""How much do fewer constraint-solver iterations change the physics? (before using them to go faster)
+
+    python benchmarks/solver_accuracy.py --dataset data/dataset.npz [--envs 64] [--steps 30] \
+        [--out reports/bench/solver_accuracy_cpu.json]
+
+From the same ``--envs`` reference states (random reference-state initialisation, seed 0) and the same
+random torque sequence (N(0, 0.3^2), clipped), the env is stepped ``--steps`` control steps (x 5
+physics substeps) under each solver setting, and its joint positions are compared with a converged
+solve (Newton, 50 iterations, 50 line-search steps): RMS hinge-angle difference (rad) and root
+position difference (m) after 1, 5, 10, 20 and ``--steps`` control steps, the fraction of envs whose state
+went non-finite, and the env's own termination rate. Episode resets are switched off (the
+comparison follows one trajectory per env). Divergence of a falling body grows with time whatever the
+solver, so the 1- and 10-step numbers are the solver's error; the last one shows where it leads.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SETTINGS = [(50, 50), (4, 4), (2, 2), (1, 2), (1, 4)]
+
+
+def rollout(dataset: str, iters: int, ls: int, n_envs: int, steps: int, seed: int):
+    import jax
+    import jax.numpy as jnp
+
+    from sdo.config import EnvConfig, SDOConfig
+    from sdo.control.env import ImitationEnv, SDOParams, reference_from_trajectory
+    from sdo.data.dataset import MotionDataset
+
+    ds = MotionDataset.load(dataset)
+    name = (ds.roles.get("formal") or tuple(ds.trajectories))[0]
+    ref = reference_from_trajectory(ds.trajectories[name])
+    env = ImitationEnv(EnvConfig(solver_iterations=iters, ls_iterations=ls, episode_steps=10**6), ds.model_xml,
+                       ds.layout, [ref])
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), n_envs))
+    acts = jnp.clip(0.3 * jax.random.normal(jax.random.PRNGKey(seed + 1), (steps, n_envs, env.action_size)), -1, 1)
+    sdo = SDOParams.from_config(SDOConfig())
+
+    def body(s, a):
+        nxt = jax.vmap(env.step, in_axes=(0, 0, None))(s, a, sdo)
+        return nxt, (nxt.data.qpos, nxt.metrics["nan"], nxt.metrics["terminated"], nxt.done)
+
+    f = jax.jit(lambda s: jax.lax.scan(body, s, acts))
+    t0 = time.perf_counter()
+    _, (qpos, nan, term, done) = f(states)
+    jax.block_until_ready(qpos)
+    alive = np.cumsum(np.asarray(done) > 0, axis=0) == 0  # (steps, envs): no reset up to and including t
+    return np.asarray(qpos), alive, np.asarray(nan), np.asarray(term), time.perf_counter() - t0
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--dataset", default=str(ROOT / "data" / "dataset.npz"))
+    ap.add_argument("--envs", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "solver_accuracy_cpu.json")
+    args = ap.parse_args(argv)
+    import jax
+
+    runs = {f"i{i}l{l}": rollout(args.dataset, i, l, args.envs, args.steps, args.seed) for i, l in SETTINGS}
+    ref_q, ref_alive = runs["i50l50"][0], runs["i50l50"][1]
+    out = dict(dataset=args.dataset, envs=args.envs, steps=args.steps, seed=args.seed, reference="i50l50",
+               device=str(jax.devices()[0]), jax=jax.__version__, python=platform.python_version(), settings={})
+    horizons = sorted({1, 5, 10, 20, args.steps})
+    for name, (q, alive, nan, term, wall) in runs.items():
+        row = dict(wall_s_incl_compile=wall, nonfinite_env_fraction=float(np.mean(np.any(nan > 0, axis=0))),
+                   terminated_step_fraction=float(np.mean(term)))
+        for h in horizons:
+            dq = q[h - 1] - ref_q[h - 1]
+            ok = np.all(np.isfinite(dq), axis=-1) & alive[h - 1] & ref_alive[h - 1]
+            row[f"envs_compared_at_{h}"] = int(ok.sum())
+            row[f"hinge_rms_rad_at_{h}"] = float(np.sqrt(np.mean(dq[ok, 7:] ** 2))) if ok.any() else None
+            row[f"root_pos_m_at_{h}"] = float(np.mean(np.linalg.norm(dq[ok, :3], axis=-1))) if ok.any() else None
+        out["settings"][name] = row
+        print(name, json.dumps(row), flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(out, f, indent=2, sort_keys=True)
+    os.replace(tmp, args.out)
+
+
+if __name__ == "__main__":
+    main()
