@@ -28,7 +28,7 @@ run_bench() {
   timeout "${BENCH_TIMEOUT:-110}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 1 \
     --repeats 1 --no-peer --out "$OUT/ppo_i4l4.json" 2>&1 | tail -4
   timeout "${BENCH_TIMEOUT:-110}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 1 \
-    --repeats 1 --no-peer --solver-iterations 1 --ls-iterations 2 --out "$OUT/ppo_i1l2.json" 2>&1 | tail -4
+    --repeats 1 --no-peer --solver-iterations 2 --ls-iterations 2 --out "$OUT/ppo_i2l2.json" 2>&1 | tail -4
   timeout "${PEER_TIMEOUT:-170}" python3 benchmarks/profile_env.py --dataset data/dataset.npz --out "$OUT/profile_gpu.jsonl" \
     --budget-s 170 --per-config-s 170 --only peer_brax_humanoid 2>&1 | tail -3
 }
