@@ -198,11 +198,17 @@ def seed_bands(curves: pd.DataFrame, metric: str, *, by: str = "condition") -> d
     return out
 
 
+_STYLES = ("-", "--", ":", "-.")
+
+
 def _band(ax, bands: dict[str, pd.DataFrame], *, sd: bool = True) -> None:
+    # each condition its own dash pattern and a thinner line than the one before, so that identical
+    # curves (e.g. an SDO bonus that is ~0) stay visible on top of each other instead of hiding
     for i, (cond, b) in enumerate(bands.items()):
         color = _color(cond, i)
         nmax = int(b["n"].max()) if len(b) else 0
-        ax.plot(b["step"], b["mean"], color=color, label=f"{cond} (n={nmax})")
+        ax.plot(b["step"], b["mean"], color=color, label=f"{cond} (n={nmax})", linestyle=_STYLES[i % len(_STYLES)],
+                linewidth=max(0.8, 2.4 - 0.6 * i))
         if sd and nmax > 1:
             ax.fill_between(b["step"], b["mean"] - b["sd"], b["mean"] + b["sd"], color=color, alpha=0.2)
 
