@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -101,11 +99,10 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "refiner_ablation_cpu.json")
     args = ap.parse_args(argv)
     res = run(args)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(res, f, indent=2, sort_keys=True)
-    os.replace(tmp, args.out)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_ppo import _atomic_write_json  # noqa: PLC0415
+
+    _atomic_write_json(args.out, res)
 
 
 if __name__ == "__main__":

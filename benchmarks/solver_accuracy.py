@@ -16,10 +16,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -74,7 +72,7 @@ def main(argv=None):
     ref_q, ref_alive = runs["i50l50"][0], runs["i50l50"][1]
     out = dict(dataset=args.dataset, envs=args.envs, steps=args.steps, seed=args.seed, reference="i50l50",
                device=str(jax.devices()[0]), jax=jax.__version__, python=platform.python_version(), settings={})
-    horizons = sorted({1, 5, 10, 20, args.steps})
+    horizons = sorted(h for h in {1, 5, 10, 20, args.steps} if h <= args.steps)
     for name, (q, alive, nan, term, wall) in runs.items():
         row = dict(wall_s_incl_compile=wall, nonfinite_env_fraction=float(np.mean(np.any(nan > 0, axis=0))),
                    terminated_step_fraction=float(np.mean(term)))
@@ -86,11 +84,10 @@ def main(argv=None):
             row[f"root_pos_m_at_{h}"] = float(np.mean(np.linalg.norm(dq[ok, :3], axis=-1))) if ok.any() else None
         out["settings"][name] = row
         print(name, json.dumps(row), flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(out, f, indent=2, sort_keys=True)
-    os.replace(tmp, args.out)
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_ppo import _atomic_write_json  # noqa: PLC0415
+
+    _atomic_write_json(args.out, out)
 
 
 if __name__ == "__main__":
