@@ -124,7 +124,7 @@ def _control(ctxs):
         elif ctx.condition == "ungated":
             base -= 0.6
         out_states.append({"eval_return": float(base + 0.01 * st["acc"][0]), "eval_episode_length": 1000.0,
-                           "updates": int(len(st["hist"]))})
+                           "updates": int(len(st["hist"])), "references": ["fake_reference"]})
     return out_states
 
 

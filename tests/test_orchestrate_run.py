@@ -250,6 +250,9 @@ def test_report_built_for_runs_made_with_overrides(tmp_path):
     keys = {x.key for x in plan_of_with(d, over).runs if x.key}
     assert len(rows) > 0 and set(rows["run_key"]) <= keys
     assert {0.2} <= set(rows["beta"].dropna())  # the overridden sweep's runs, not the spec as written
+    t4 = pd.read_csv(d / "rep" / "tables" / "table4_settings.csv")
+    refs = t4[(t4["section"] == "ENV") & (t4["parameter"] == "references")]["value"].tolist()
+    assert refs and "fake_reference" in str(refs[0])  # Table 4 names the reference the runs tracked
 
 
 def plan_of_with(cwd, overrides, spec="pipeline.yaml"):

@@ -54,6 +54,7 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
             res = store.run(r.key).results() if r.key else None
             if res:
                 for k in ("total_timesteps", "eval_return", "eval_episode_length", "eval_episodes",
+                          "zero_action_return", "zero_action_episode_length",
                           "train_mimic_return_final", "wall_s", "sps", "device"):
                     if k in res:
                         row[k] = res[k]
@@ -71,7 +72,7 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
     return rows, curves, extra
 
 
-def _settings(plan) -> dict | None:
+def _settings(plan, store: RunStore | None = None) -> dict | None:
     for sp in plan.stages.values():
         if sp.kind == "formal" and sp.runs:
             cfg = next((r.config for r in sp.runs if r.config), None)
@@ -84,7 +85,14 @@ def _settings(plan) -> dict | None:
                 if r.condition == "sdo" and r.config:
                     sdo.update({k: r.config.get("sdo", {}).get(k) for k in SWEPT})
                     break
-            return {"ppo": cfg.get("ppo", {}), "sdo": sdo, "env": cfg.get("env", {}), "eval": cfg.get("eval", {})}
+            env = dict(cfg.get("env", {}))
+            if not env.get("references") and store is not None:  # empty = the data roles: say which ran
+                for r in sp.runs:
+                    res = store.run(r.key).results() if r.key else None
+                    if res and res.get("references"):
+                        env["references"] = list(res["references"])
+                        break
+            return {"ppo": cfg.get("ppo", {}), "sdo": sdo, "env": env, "eval": cfg.get("eval", {})}
     return None
 
 
@@ -146,7 +154,7 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
     tables = StudyTables(
         runs=pd.DataFrame(rows) if rows else None,
         curves=pd.DataFrame(curves) if curves else None,
-        spearman=spearman, lock=_lock(plan), roles=roles, settings=_settings(plan))
+        spearman=spearman, lock=_lock(plan), roles=roles, settings=_settings(plan, rs))
     provenance = {
         "study": study.name, "spec": str(spec_path), "spec_hash": study.spec_hash(),
         "code_version": plan.code_version, "git_sha": git_sha(), "packages": _versions(),
