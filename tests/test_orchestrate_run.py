@@ -52,12 +52,12 @@ def wait_for(pred, timeout=60.0):
     raise AssertionError("timed out waiting")
 
 
-def plan_of(cwd, spec="pipeline.yaml"):
+def plan_of(cwd, spec="pipeline.yaml", overrides=()):
     old = os.getcwd()
     os.chdir(cwd)
     try:
         os.environ["SDO_CODE_VERSION"] = "test-cv"
-        return make_plan(load_study(spec), RunStore("runs"))
+        return make_plan(load_study(spec, list(overrides)), RunStore("runs"))
     finally:
         os.environ.pop("SDO_CODE_VERSION", None)
         os.chdir(old)
@@ -247,20 +247,10 @@ def test_report_built_for_runs_made_with_overrides(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "not built" not in r.stdout and (d / "rep" / "runs.csv").exists(), r.stdout
     rows = pd.read_csv(d / "rep" / "runs.csv")
-    keys = {x.key for x in plan_of_with(d, over).runs if x.key}
+    keys = {x.key for x in plan_of(d, overrides=over).runs if x.key}
     assert len(rows) > 0 and set(rows["run_key"]) <= keys
     assert {0.2} <= set(rows["beta"].dropna())  # the overridden sweep's runs, not the spec as written
     t4 = pd.read_csv(d / "rep" / "tables" / "table4_settings.csv")
     refs = t4[(t4["section"] == "ENV") & (t4["parameter"] == "references")]["value"].tolist()
     assert refs and "fake_reference" in str(refs[0])  # Table 4 names the reference the runs tracked
 
-
-def plan_of_with(cwd, overrides, spec="pipeline.yaml"):
-    old = os.getcwd()
-    os.chdir(cwd)
-    try:
-        os.environ["SDO_CODE_VERSION"] = "test-cv"
-        return make_plan(load_study(spec, overrides), RunStore("runs"))
-    finally:
-        os.environ.pop("SDO_CODE_VERSION")
-        os.chdir(old)
