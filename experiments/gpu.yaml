@@ -4,6 +4,11 @@
 # synced into MLflow and reported here (`sdo-run sync`, `sdo-report`). Same stages as formal.yaml;
 # only the budgets differ (the predictor's training steps, the sweep's grid and steps, the formal
 # runs' 20M instead of 300M steps). reports/README.md records what was actually run.
+# Control stages use 2 Newton / 2 line-search iterations instead of the default 4 / 4 (the Brax peer
+# uses 1 / 4): measured 1.6x faster on the CPU, at an RMS hinge-angle difference of 0.041 rad from a
+# converged solve after 20 control steps (0.0047 at 4 / 4; reports/bench/solver_accuracy_cpu.json).
+# It is what lets the formal study's 20M-step arm finish inside one 10-minute GPU call; both arms
+# (and every run of a stage) share the same physics.
 study: sdo-gpu
 stages:
   - kind: dataset
@@ -43,6 +48,7 @@ stages:
     # a coarse sweep of the agreement temperature (the gate a = exp(-d/tau_distance) was closed at
     # tau_distance = 0.5 in the first GPU round: an early policy is d ~ 10 from the prior's target)
     ppo: {total_timesteps: 2048000, checkpoint_every: 5}
+    env: {solver_iterations: 2, ls_iterations: 2}
     grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [0.5, 4.0, 16.0]}
     seeds: [0, 1, 2]
     lock_file: store:locks/gpu-validation.json
@@ -52,6 +58,7 @@ stages:
     name: diagnostic
     inputs: {data: data, calibration: calibration, lock: validation}
     ppo: {total_timesteps: 2048000, checkpoint_every: 5}
+    env: {solver_iterations: 2, ls_iterations: 2}
     conditions: [baseline, ungated, sdo]
     seeds: [0, 1, 2]
     resources: {num_gpus: 1, group_size: 9}
@@ -60,6 +67,7 @@ stages:
     name: formal
     inputs: {data: data, calibration: calibration, lock: validation}
     ppo: {total_timesteps: 20480000, checkpoint_every: 10}
+    env: {solver_iterations: 2, ls_iterations: 2}
     conditions: [baseline, sdo]
     seeds: [0, 1, 2, 3, 4]
     resources: {num_gpus: 1, group_size: 10}
