@@ -175,3 +175,28 @@ def test_artifact_input_hash(work):
     b = keys("art.yaml")
     pre = [k for k in a if k[0] == "predictor"][0]
     assert a[pre] != b[pre]
+
+
+@pytest.mark.parametrize("spec", sorted(p.name for p in (REPO / "experiments").glob("*.yaml")))
+def test_shipped_specs_load(spec, tmp_path, monkeypatch):
+    """Every spec in experiments/ validates (no data file needed to load a spec)."""
+    shutil.copytree(REPO / "experiments", tmp_path / "experiments")
+    monkeypatch.chdir(tmp_path)
+    study = load_study(f"experiments/{spec}")
+    assert study.stages
+
+
+def test_subset_of_seeds_and_group_keeps_run_keys(work):
+    """Running part of a stage (fewer seeds/conditions, a smaller group: how a GPU call that cannot
+    fit a whole stage runs it) plans the very runs of the whole stage, so the parts add up."""
+    (work / "locks").mkdir(exist_ok=True)
+    (work / "locks" / "sweep.json").write_text(json.dumps(
+        {"locked": {"beta": 0.1, "lambda_ref": 1.0, "tau_energy": 1.0, "tau_distance": 2.0}}))
+    full = make_plan(load_study("pipeline.yaml"), RunStore("runs"))
+    part = make_plan(load_study("pipeline.yaml", ["formal.seeds=[0]", "formal.conditions=[sdo]",
+                                                  "formal.resources.group_size=1"]), RunStore("runs"))
+    fk = {(r.condition, r.seed): r.key for r in full.stages["formal"].runs}
+    pk = {(r.condition, r.seed): r.key for r in part.stages["formal"].runs}
+    assert len(pk) == 1 and len(fk) > 1 and None not in fk.values()
+    for k, v in pk.items():
+        assert fk[k] == v
