@@ -433,6 +433,19 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
                 "Training metrics per condition, mean ± sd over seeds.", (g,),
                 lambda g=g, stage=stage: F.fig_training_curves(g, title=f"Training curves: {stage} (mean ± sd over seeds)")))
 
+    # ---- every control run against a zero-torque policy on the same starts (Sec. 4.4's evaluator)
+    if {"zero_action_return", "eval_return"} <= set(runs.columns):
+        try:
+            zt = T.table_zero_action(runs)
+        except ValueError as e:
+            missing.append(str(e))
+        else:
+            artifacts.append(_table_artifact(
+                "table_zero_action", "Policies vs a zero-torque policy",
+                "Mean deterministic return and episode length (common evaluator, β_eval = 0) of each stage's "
+                "finished runs per condition, next to a zero-torque policy from the same starts; the ratio is "
+                "mean(policy) / mean(zero torque).", zt))
+
     # ---- Tables 3 and 4
     if tables.roles is None or len(tables.roles) == 0:
         missing.append("roles: no data-role summary recorded; Table 3 not built")

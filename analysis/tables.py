@@ -168,3 +168,41 @@ def table5_paired(wide: pd.DataFrame, baseline: str = "baseline", treatment: str
     num = [baseline, treatment, "difference", "relative_difference_pct"]
     out[num] = out[num].astype(float).round(decimals)
     return out
+
+
+# --------------------------------------------------------------------------- policy vs zero torque
+ZERO_COLS = ("eval_return", "zero_action_return", "eval_episode_length", "zero_action_episode_length")
+
+
+def table_zero_action(runs: pd.DataFrame, decimals: int = 3) -> pd.DataFrame:
+    """Each finished control run's evaluation next to a zero-torque policy's on the same starts.
+
+    One row per (stage, condition) with the number of runs, the means of the policy's and the
+    zero-torque policy's deterministic return and episode length (the common evaluator, beta_eval = 0),
+    the return ratio mean(policy) / mean(zero torque), and how many runs beat zero torque on return.
+    Runs without a zero-torque score (older stores) are left out. Raises ``ValueError`` when no run has
+    both numbers.
+    """
+    need = ["stage", "condition", *ZERO_COLS]
+    missing = [c for c in need if c not in runs.columns]
+    if missing:
+        raise ValueError(f"zero-action table: runs lack column(s) {missing}")
+    df = runs[need].copy()
+    for c in ZERO_COLS:
+        df[c] = pd.to_numeric(df[c], errors="coerce")
+    df = df.dropna(subset=["eval_return", "zero_action_return"])
+    if df.empty:
+        raise ValueError("zero-action table: no finished run has both an evaluation and a zero-torque score")
+    rows = []
+    for (stage, cond), g in df.groupby(["stage", "condition"], sort=False):
+        pr, zr = g["eval_return"].to_numpy(float), g["zero_action_return"].to_numpy(float)
+        rows.append({"stage": stage, "condition": cond, "runs": int(len(g)),
+                     "eval_return": float(pr.mean()), "zero_action_return": float(zr.mean()),
+                     "return_ratio": float(pr.mean() / zr.mean()) if zr.mean() != 0 else np.nan,
+                     "runs_above_zero_action": int(np.sum(pr > zr)),
+                     "eval_episode_length": float(g["eval_episode_length"].mean()),
+                     "zero_action_episode_length": float(g["zero_action_episode_length"].mean())})
+    out = pd.DataFrame(rows)
+    num = ["eval_return", "zero_action_return", "return_ratio", "eval_episode_length", "zero_action_episode_length"]
+    out[num] = out[num].astype(float).round(decimals)
+    return out

@@ -147,3 +147,41 @@ def test_from_dir_roundtrip(tmp_path):
     (tmp_path / "settings.json").write_text("{bad")
     with pytest.raises(ValueError, match="settings.json: invalid JSON"):
         StudyTables.from_dir(tmp_path)
+
+
+def test_zero_action_table():
+    from analysis.tables import table_zero_action
+
+    runs = pd.DataFrame({
+        "stage": ["formal"] * 4 + ["validation"],
+        "condition": ["baseline", "baseline", "sdo", "sdo", "sdo"],
+        "eval_return": [30.0, 10.0, 50.0, None, 4.0],
+        "zero_action_return": [10.0, 10.0, 10.0, 10.0, None],
+        "eval_episode_length": [60.0, 20.0, 80.0, None, 9.0],
+        "zero_action_episode_length": [20.0, 30.0, 20.0, 20.0, None],
+    })
+    t = table_zero_action(runs).set_index(["stage", "condition"])
+    assert list(t.index) == [("formal", "baseline"), ("formal", "sdo")]  # runs lacking a number are left out
+    b = t.loc[("formal", "baseline")]
+    assert b["runs"] == 2 and b["eval_return"] == 20.0 and b["zero_action_return"] == 10.0
+    assert b["return_ratio"] == 2.0 and b["runs_above_zero_action"] == 1
+    assert b["eval_episode_length"] == 40.0 and b["zero_action_episode_length"] == 25.0
+    assert t.loc[("formal", "sdo"), "return_ratio"] == 5.0
+    with pytest.raises(ValueError, match="no finished run"):
+        table_zero_action(runs.assign(zero_action_return=None))
+    with pytest.raises(ValueError, match="lack column"):
+        table_zero_action(runs.drop(columns="zero_action_return"))
+
+
+def test_report_has_zero_action_table(tmp_path):
+    tables = synth_tables()
+    runs = tables.runs.copy()
+    ctrl = runs["stage"].isin(["validation", "diagnostic", "formal"])
+    runs.loc[ctrl, "zero_action_return"] = 1.0
+    runs.loc[ctrl, "zero_action_episode_length"] = 5.0
+    if "eval_episode_length" not in runs.columns:
+        runs["eval_episode_length"] = 10.0
+    tables.runs = runs
+    build_report(tables, tmp_path, study="t", n_boot=200)
+    md = (tmp_path / "tables" / "table_zero_action.md").read_text()
+    assert "zero_action_return" in md and "formal" in md
