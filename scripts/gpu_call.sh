@@ -14,7 +14,7 @@ export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache XLA_PYTHON_CLIENT_MEM_FRACTION=0.
 export SDO_NO_REPORT=1
 export SDO_CODE_VERSION="${SDO_CODE_VERSION:-}"
 [ -z "$SDO_CODE_VERSION" ] && unset SDO_CODE_VERSION
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
+{ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; python3 -c "import jax, jaxlib, mujoco; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'mujoco', mujoco.__version__)"; } | tee "$OUT/gpu.txt"
 STORE=/tmp/store
 mkdir -p $STORE
 if [ -f gpu_store/store.tar.gz ]; then tar -xzf gpu_store/store.tar.gz -C $STORE; fi
