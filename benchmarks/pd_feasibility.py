@@ -17,10 +17,7 @@ Writes ``reports/bench/pd_feasibility_<device>.json`` (atomically).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -28,14 +25,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-
-
-def _atomic_write_json(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
 
 
 def main(argv=None) -> dict:
@@ -54,7 +43,7 @@ def main(argv=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from bench_ppo import synthetic_prior  # noqa: PLC0415  (the prior is unused: beta = 0)
+    from bench_ppo import _atomic_write_json, synthetic_prior  # noqa: PLC0415  (the prior is unused: beta = 0)
 
     from sdo.config import EnvConfig
     from sdo.control.env import ImitationEnv, SDOParams, reference_from_trajectory
