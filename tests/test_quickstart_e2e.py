@@ -264,3 +264,26 @@ def test_sigkill_then_resume(reference, tmp_path):
     for col in ("eval_return", "eval_episode_length"):
         diff = m[m[f"{col}_ref"] != m[f"{col}_kill"]]
         assert diff.empty, f"{col} differs after kill + resume:\n{diff[on + [f'{col}_ref', f'{col}_kill']]}"
+
+
+def test_within_clip_script_reproduces_the_stage_table(reference):
+    """scripts/energy_within_clip.py rebuilds horizon 1 of the calibration stage's Spearman table from
+    the stored priors alone (pooled over the validation clips, same windows and bootstrap), and splits
+    it by clip."""
+    d, _, _ = reference
+    plan = _plan(d)
+    cal = next(r for r in plan.runs if r.stage == "calibration")
+    out = d / "within.csv"
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "energy_within_clip.py"), "--store", str(d / "runs"),
+                        "--windows", "--out", str(out)], capture_output=True, text=True, env=_env(), timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = pd.read_csv(out)
+    stage = pd.read_csv(d / "runs" / cal.key / "artifacts" / "spearman.csv")
+    want = stage[stage["horizon"] == 1].set_index("energy")
+    pooled = got[got["clip"] == "pooled"].set_index("energy")
+    for e in ("E_SDO", "E_lat", "E_ref"):
+        for col in ("rho", "ci_low", "ci_high", "n"):
+            assert pooled.loc[e, col] == pytest.approx(want.loc[e, col], rel=1e-9, abs=1e-12), (e, col)
+    clips = set(got["clip"]) - {"pooled"}
+    assert len(clips) == 2
+    assert got[got["clip"].isin(clips)].groupby("energy")["n"].sum().eq(pooled["n"]).all()
