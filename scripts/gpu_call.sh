@@ -4,8 +4,9 @@
 # Installs the carried wheels (.whl) into /tmp/site, restores the run store (gpu_store/store.tar.gz
 # if carried, else the committed reports/formal/store.tar.gz), runs `sdo-run experiments/gpu.yaml --only STAGE $SETS` in-process without MLflow for each
 # STAGE in turn (each under what is left of DEADLINE_S seconds, default 540), and after each one
-# packs the store (minus checkpoints and the 250 MB predictor weights) into $OUT/store.tar.gz, so a
-# call cut short still brings back every stage it finished.
+# packs the store (minus checkpoints, trained policies and the 250 MB predictor weights) into
+# $OUT/store.tar.gz and the policies this call trained into $OUT/policies.tar.gz, so a call cut short
+# still brings back every stage it finished.
 # With "bench" it also runs benchmarks/bench_ppo.py (10 vmapped runs, Brax peer) into $OUT.
 set -uo pipefail
 # SKIP_INSTALL=1: a dry run where the packages are already importable (e.g. on the CPU machine)
@@ -57,8 +58,12 @@ for st in "${ONLY[@]}"; do
   timeout "$left" python3 -m sdo.orchestrate.cli experiments/gpu.yaml --executor inprocess --no-mlflow \
     --store $STORE/runs --only "$st" ${SETS:-} 2>&1 | grep -v "steps/s" | tee -a "$OUT/stages.log" | tail -25
   echo "stage $st wall: $(( $(date +%s) - T0 )) s (limit $left s)" | tee -a "$OUT/wall.txt"
+  # the store without the trained policies (0.8 MB a run, incompressible) travels in every later call;
+  # the policies come back beside it in their own archive
   (cd $STORE && tar --exclude='*/checkpoints/*' --exclude='predictor.msgpack' --exclude='dataset.npz' \
-    -czf "$OUT/store.tar.gz.tmp" runs && mv "$OUT/store.tar.gz.tmp" "$OUT/store.tar.gz")
+    --exclude='policy.msgpack' -czf "$OUT/store.tar.gz.tmp" runs && mv "$OUT/store.tar.gz.tmp" "$OUT/store.tar.gz")
+  (cd $STORE && find runs -name policy.msgpack -newer "$OUT/gpu.txt" | tar -czf "$OUT/policies.tar.gz.tmp" -T - \
+    && mv "$OUT/policies.tar.gz.tmp" "$OUT/policies.tar.gz")
 done
 ls -la "$OUT"
 if [ "${2:-}" = "bench" ] && [ -z "${BENCH_FIRST:-}" ]; then run_bench; fi

@@ -4,6 +4,7 @@
 # FILES_AT is the folder the device tool put the call's $OUT files in. This
 #   * makes the returned store.tar.gz the committed study store (reports/formal/store.tar.gz, which
 #     the next gpu_call.sh continues from),
+#   * keeps the trained policies (policies.tar.gz) in the git-ignored gpu_policies/,
 #   * copies the benchmark JSONs (ppo_throughput.json -> reports/bench/ppo_throughput.json,
 #     ppo_i*.json, profile_gpu.jsonl) and the call's gpu.txt / wall.txt / stages.log into
 #     reports/formal/calls/<UTC time>/,
@@ -27,6 +28,9 @@ export SDO_CODE_VERSION
 STAMP=$(date -u +%Y%m%dT%H%M%SZ)
 CALL=reports/formal/calls/$STAMP
 for f in gpu.txt wall.txt stages.log; do [ -f "$SRC/$f" ] && put "$SRC/$f" "$CALL/$f"; done
+# trained policies stay on this machine (git-ignored gpu_policies/): committed, they would travel
+# with every later call and push it past its 64 MiB
+[ -f "$SRC/policies.tar.gz" ] && put "$SRC/policies.tar.gz" "gpu_policies/$STAMP.tar.gz"
 [ -f "$SRC/ppo_throughput.json" ] && put "$SRC/ppo_throughput.json" reports/bench/ppo_throughput.json
 for f in "$SRC"/ppo_i*.json "$SRC"/profile_gpu.jsonl; do [ -f "$f" ] && put "$f" "reports/bench/$(basename "$f")"; done
 if [ -f "$SRC/store.tar.gz" ]; then
