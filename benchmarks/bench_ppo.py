@@ -182,7 +182,7 @@ def measure_peer(args) -> tuple[float | None, str | None, dict]:
         kw = dict(num_timesteps=args.peer_steps, num_evals=4, reward_scaling=0.1, episode_length=1000,
                   normalize_observations=True, action_repeat=1, unroll_length=20, num_minibatches=32,
                   num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4, entropy_cost=1e-3,
-                  num_envs=2048, batch_size=1024, seed=0)
+                  num_envs=args.peer_envs, batch_size=args.peer_batch, seed=0)
         t0 = time.perf_counter()
         brax_ppo.train(environment=env, progress_fn=progress, **kw)
         total = time.perf_counter() - t0
@@ -210,6 +210,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--tiny", action="store_true", help="CPU smoke test on the tests' tiny model")
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--peer-steps", type=int, default=5_000_000)
+    ap.add_argument("--peer-envs", type=int, default=2048, help="the peer's envs (2048 as in Brax's humanoid config)")
+    ap.add_argument("--peer-batch", type=int, default=1024, help="the peer's minibatch size")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "ppo_throughput.json")
     args = ap.parse_args(argv)
     if args.tiny and args.num_envs == 2048:

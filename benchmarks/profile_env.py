@@ -12,6 +12,12 @@ budget ends is recorded as skipped. Modes:
   a ``lax.scan``;
 - ``env``: the full ``ImitationEnv.step`` (physics + kinematics refresh + MimicReward + SDO reward +
   termination + reset selection) under the same conditions;
+- ``sdo_terms``: only the SDO reward's part of ``ImitationEnv.step`` (the prior lookup at the reference
+  frame, Eqs. 14-20 through the same ``sdo.reward`` functions, the ungated switch and the agreement
+  metric) on the states of ``batch`` reset envs, ``--k`` times in a ``lax.scan`` (each pass feeds its
+  bonus back into qpos by 1e-7 so XLA cannot hoist it); with ``env`` at the same batch it bounds what
+  the SDO terms cost inside a step (baseline and sdo runs execute the same program, so
+  ``bench_ppo.py``'s ``sdo_overhead`` cannot show it);
 - ``ppo``: ``n_runs`` vmapped PPO updates of the paper's per-run config (2048 envs x 200 steps,
   4 x 32 minibatches), one update timed after a compiled warm-up.
 
@@ -43,6 +49,7 @@ CONFIGS = {
     "env_b2048_i4l4": ("env", 2048, 4, 4, "", {}),
     "env_b40960_i4l4": ("env", 40960, 4, 4, "", {}),
     "ppo_n10_i2l2": ("ppo", 2048, 2, 2, "", {"n_runs": 10}),
+    "sdo_terms_b20480": ("sdo_terms", 20480, 2, 2, "", {}),
 }
 
 
@@ -76,13 +83,14 @@ def worker(args) -> dict:
         sys.path.insert(0, str(ROOT / "benchmarks"))
         from bench_ppo import measure_peer  # noqa: PLC0415
 
-        sps, reason, info = measure_peer(argparse.Namespace(peer_steps=args.peer_steps))
+        sps, reason, info = measure_peer(argparse.Namespace(peer_steps=args.peer_steps, peer_envs=2048,
+                                                            peer_batch=1024))
         return dict(name=args.name, mode=mode, batch=2048, sps=sps, reason=reason, peer=info,
                     device=str(jax.devices()[0].device_kind))
     env, cfg = _env(args.dataset, iters, ls)
     out = dict(name=args.name, mode=mode, batch=batch, solver_iterations=iters, ls_iterations=ls,
                xla_flags=flags, device=str(jax.devices()[0].device_kind), substeps=cfg.substeps)
-    if mode in ("env", "physics"):
+    if mode in ("env", "physics", "sdo_terms"):
         keys = jax.random.split(jax.random.PRNGKey(0), batch)
         states = jax.jit(jax.vmap(env.reset))(keys)
         act = 0.3 * jax.random.normal(jax.random.PRNGKey(1), (batch, env.action_size))
@@ -95,6 +103,32 @@ def worker(args) -> dict:
                     return jax.vmap(env.step, in_axes=(0, 0, None))(s, act, sdo), None
                 return jax.lax.scan(body, s, None, length=K)[0]
             x0 = states
+        elif mode == "sdo_terms":
+            from sdo import reward as sdo_reward  # noqa: PLC0415
+
+            p = env.params
+
+            def terms(qpos, qvel, traj, t):  # the SDO lines of ImitationEnv.step
+                t1 = jnp.minimum(t + 1, p.ref_len[traj] - 1)
+                d_state = sdo_reward.state_distance(qpos, qvel, p.prior_qpos[traj, t1], p.prior_qvel[traj, t1],
+                                                    p.s_q, p.s_qd, env.pos_idx, env.quat_idx, env.distance_weights)
+                c_gate = sdo_reward.reliability(p.E_lat[traj, t1], p.E_ref[traj, t1], sdo.lambda_ref,
+                                                sdo.tau_energy)
+                c = jnp.where(sdo.ungated > 0, jnp.float32(1.0), c_gate)
+                valid = p.valid[traj, t1]
+                bonus = sdo_reward.sdo_bonus(c, d_state, sdo.beta, sdo.tau_distance, valid)
+                agree = jnp.where(valid, sdo_reward.agreement(jnp.where(valid, d_state, 0.0), sdo.tau_distance), 0.0)
+                return bonus + 1e-9 * agree  # keeps the agreement metric live
+
+            traj_b, t_b = states.info["traj"], states.info["t"]
+
+            def run(x):
+                def body(x, _):
+                    qpos, qvel = x
+                    b = jax.vmap(terms)(qpos, qvel, traj_b, t_b)
+                    return (qpos + 1e-7 * b[:, None], qvel), None
+                return jax.lax.scan(body, x, None, length=K)[0]
+            x0 = (states.data.qpos, states.data.qvel)
         else:
             def run(d):
                 def one(d):

@@ -57,7 +57,11 @@ stages:
   - kind: diagnostic
     name: diagnostic
     inputs: {data: data, calibration: calibration, lock: validation}
-    ppo: {total_timesteps: 2048000, checkpoint_every: 5}
+    # the formal runs' 20.48M steps, not the paper's 1M: after 2M steps (the validation sweep) every
+    # policy is still within 3 % of zero torque, so a diagnostic that short cannot tell the conditions
+    # apart. Same PPO settings as the formal stage (checkpoint_every included), so its baseline and
+    # sdo runs of seeds 0-2 repeat formal runs and check, across calls, that a seed fixes a run.
+    ppo: {total_timesteps: 20480000, checkpoint_every: 10}
     env: {solver_iterations: 2, ls_iterations: 2}
     conditions: [baseline, ungated, sdo]
     seeds: [0, 1, 2]

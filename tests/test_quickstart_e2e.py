@@ -287,3 +287,33 @@ def test_within_clip_script_reproduces_the_stage_table(reference):
     clips = set(got["clip"]) - {"pooled"}
     assert len(clips) == 2
     assert got[got["clip"].isin(clips)].groupby("energy")["n"].sum().eq(pooled["n"]).all()
+
+
+def test_reevaluate_script_reproduces_the_stage_evaluator(reference):
+    """scripts/reevaluate.py re-runs Sec. 4.4's evaluator on the stored policies: with the stage's own
+    settings (--check) it gives the stored eval numbers exactly (same machine, same seed), and it pairs
+    the re-evaluated runs by seed."""
+    d, _, _ = reference
+    plan = _plan(d)
+    formal = [r for r in plan.runs if r.stage == "formal"]
+    out = d / "reeval.json"
+    r = subprocess.run([sys.executable, str(REPO / "scripts" / "reevaluate.py"), "--store", str(d / "runs"),
+                        "--stage", "formal", "--envs", "4", "--steps", "40", "--check", "--zero", "--out", str(out)],
+                       capture_output=True, text=True, env=_env(), timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = json.loads(out.read_text())
+    assert sorted(row["key"] for row in got["runs"]) == sorted(x.key for x in formal)
+    for row in got["runs"]:
+        res = json.loads((d / "runs" / row["key"] / "results.json").read_text())
+        assert row["check_eval_return"] == res["eval_return"], row
+        assert row["check_eval_episode_length"] == res["eval_episode_length"], row
+        assert row["eval_episodes"] >= 4 and math.isfinite(row["eval_return"])
+        assert math.isfinite(row["zero_action_return"])
+    assert got["paired"]["seeds"] == sorted({x.seed for x in formal})
+    assert set(got["paired"]["comparisons"]) == {"return", "episode_length"}
+    # a store without the stage's policies is refused with one line and exit 2
+    bad = subprocess.run([sys.executable, str(REPO / "scripts" / "reevaluate.py"), "--store", str(d / "runs"),
+                          "--stage", "no_such_stage", "--out", str(d / "never.json")],
+                         capture_output=True, text=True, env=_env(), timeout=120)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: --store:") and "Traceback" not in bad.stderr
+    assert not (d / "never.json").exists()
