@@ -7,7 +7,13 @@
 # packs the store (minus checkpoints, trained policies and the 250 MB predictor weights) into
 # $OUT/store.tar.gz and the policies this call trained into $OUT/policies.tar.gz, so a call cut short
 # still brings back every stage it finished.
-# With "bench" it also runs benchmarks/bench_ppo.py (10 vmapped runs, Brax peer) into $OUT.
+# Extra words after the stage list, run after the stages in the order given:
+#   bench    benchmarks/bench_ppo.py (10 vmapped runs, Brax peer) into $OUT/ppo_throughput.json
+#            (BENCH_FIRST=1: before the stages instead)
+#   profile  benchmarks/profile_env.py's env step vs the SDO terms alone -> $OUT/profile_gpu.jsonl
+#   reeval   scripts/reevaluate.py on REEVAL_STAGE's (default formal) stored policies with 512 envs and
+#            --check -> $OUT/reeval_<stage>_e512.json; the policies come from the carried
+#            gpu_policies/*.tar.gz (carry the formal ones only: the call must stay under 64 MiB)
 set -uo pipefail
 # SKIP_INSTALL=1: a dry run where the packages are already importable (e.g. on the CPU machine)
 if [ -z "${SKIP_INSTALL:-}" ]; then
@@ -20,7 +26,7 @@ export SDO_CODE_VERSION="${SDO_CODE_VERSION:-}"
 [ -z "$SDO_CODE_VERSION" ] && unset SDO_CODE_VERSION
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; python3 -c "import jax, jaxlib, mujoco; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'mujoco', mujoco.__version__)"; } | tee "$OUT/gpu.txt"
 STORE=/tmp/store
-mkdir -p $STORE
+mkdir -p $STORE  # kept on a warm machine: a stage cut off there resumes from its checkpoints
 # the store to continue: gpu_store/store.tar.gz when carried, else the committed reports/formal/store.tar.gz
 SRC=gpu_store/store.tar.gz; [ -f "$SRC" ] || SRC=reports/formal/store.tar.gz
 if [ -f "$SRC" ]; then tar -xzf "$SRC" -C $STORE && echo "restored the run store from $SRC"; fi
@@ -45,7 +51,8 @@ run_bench() {
       --out "$OUT/ppo_i${it%/*}l${it#*/}.json" 2>&1 | tail -3
   done
 }
-if [ "${2:-}" = "bench" ] && [ -n "${BENCH_FIRST:-}" ]; then run_bench; fi
+EXTRAS=" ${*:2} "
+if [[ "$EXTRAS" == *" bench "* ]] && [ -n "${BENCH_FIRST:-}" ]; then run_bench; fi
 T_START=$(date +%s)
 DEADLINE_S="${DEADLINE_S:-${STAGE_TIMEOUT:-540}}"
 : > "$OUT/wall.txt"
@@ -67,4 +74,17 @@ for st in "${ONLY[@]}"; do
     && mv "$OUT/policies.tar.gz.tmp" "$OUT/policies.tar.gz")
 done
 ls -la "$OUT"
-if [ "${2:-}" = "bench" ] && [ -z "${BENCH_FIRST:-}" ]; then run_bench; fi
+for extra in "${@:2}"; do
+  case "$extra" in
+    bench) [ -z "${BENCH_FIRST:-}" ] && run_bench ;;
+    profile)
+      timeout "${PROFILE_TIMEOUT:-200}" python3 benchmarks/profile_env.py --dataset data/dataset.npz \
+        --only env_b20480_i2l2 sdo_terms_b20480 --budget-s "${PROFILE_TIMEOUT:-200}" --out "$OUT/profile_gpu.jsonl" 2>&1 | tail -3 ;;
+    reeval)
+      st="${REEVAL_STAGE:-formal}"
+      for t in gpu_policies/*.tar.gz; do [ -f "$t" ] && tar -xzf "$t" -C $STORE; done
+      timeout "${REEVAL_TIMEOUT:-240}" python3 scripts/reevaluate.py --store $STORE/runs --dataset data/dataset.npz \
+        --stage "$st" --envs "${REEVAL_ENVS:-512}" --check --out "$OUT/reeval_${st}_e${REEVAL_ENVS:-512}.json" 2>&1 | grep -v "^Failed" | tail -12 ;;
+    *) echo "unknown extra '$extra' (bench, profile, reeval)" ;;
+  esac
+done

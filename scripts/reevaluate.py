@@ -42,15 +42,18 @@ def _read(path: Path) -> dict:
         raise
 
 
-def stage_runs(store: Path, stage: str) -> list[dict]:
-    """Finished runs of ``stage`` (config, results, policy path), sorted by condition and seed."""
+def stage_runs(store: Path, stage: str, code_version: str) -> list[dict]:
+    """Finished runs of ``stage`` made with engine code ``code_version`` (config, results, policy
+    path), sorted by condition and seed. A store may also hold runs of older code (other keys)."""
     runs = []
     for d in sorted(p for p in store.iterdir() if p.is_dir()):
         cfg_p, st_p = d / "config.json", d / "status.json"
         if not (cfg_p.exists() and st_p.exists()):
             continue
         cfg = _read(cfg_p)
-        if cfg.get("stage") != stage or _read(st_p).get("status") != "done":
+        if cfg.get("stage") != stage or cfg.get("code_version") != code_version:
+            continue
+        if _read(st_p).get("status") != "done":
             continue
         pol = d / "artifacts" / "policy.msgpack"
         runs.append(dict(key=d.name, dir=d, cfg=cfg, results=_read(d / "results.json"), policy=pol))
@@ -75,9 +78,20 @@ def main(argv=None) -> dict:
         _fail("--envs and --steps must be positive")
     if not args.store.is_dir():
         _fail(f"--store: {args.store} is not a folder")
-    runs = stage_runs(args.store, args.stage)
+    from sdo.orchestrate.plan import code_version
+
+    cv = code_version()  # SDO_CODE_VERSION pins it, as for sdo-run / sdo-report
+    runs = stage_runs(args.store, args.stage, cv)
     if not runs:
-        _fail(f"--store: {args.store} has no finished run of stage '{args.stage}'")
+        _fail(f"--store: {args.store} has no finished run of stage '{args.stage}' with code version {cv[:12]}"
+              " (set SDO_CODE_VERSION to the runs' engine code)")
+    seen: dict = {}
+    for r in runs:
+        cs = (r["cfg"]["condition"], r["cfg"]["seed"])
+        if cs in seen:
+            _fail(f"--store: runs {seen[cs]} and {r['key']} are both {cs[0]} seed {cs[1]} of stage "
+                  f"'{args.stage}' (a store of one study and one spec is expected)")
+        seen[cs] = r["key"]
     missing = [r["key"] for r in runs if not r["policy"].exists()]
     if missing:
         _fail(f"--store: no artifacts/policy.msgpack for runs {missing} (unpack the call's policies archive)")
