@@ -60,12 +60,15 @@ stages:
     # the formal runs' 20.48M steps, not the paper's 1M: after 2M steps (the validation sweep) every
     # policy is still within 3 % of zero torque, so a diagnostic that short cannot tell the conditions
     # apart. Same PPO settings as the formal stage (checkpoint_every included), so its baseline and
-    # sdo runs of seeds 0-2 repeat formal runs and check, across calls, that a seed fixes a run.
+    # sdo runs repeat formal runs of the same seeds (on other hardware, in another vmapped group:
+    # scripts/crosscheck.py compares them). Two seeds (the paper's diagnostic has one): the six runs
+    # are one vmapped group, one GPU call of about 500 s; a third seed adds runs with new keys and
+    # leaves these six as they are.
     ppo: {total_timesteps: 20480000, checkpoint_every: 10}
     env: {solver_iterations: 2, ls_iterations: 2}
     conditions: [baseline, ungated, sdo]
-    seeds: [0, 1, 2]
-    resources: {num_gpus: 1, group_size: 9}
+    seeds: [0, 1]
+    resources: {num_gpus: 1, group_size: 6}
 
   - kind: formal
     name: formal
