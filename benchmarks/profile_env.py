@@ -12,11 +12,11 @@ budget ends is recorded as skipped. Modes:
   a ``lax.scan``;
 - ``env``: the full ``ImitationEnv.step`` (physics + kinematics refresh + MimicReward + SDO reward +
   termination + reset selection) under the same conditions;
-- ``sdo_terms``: only the SDO reward's part of ``ImitationEnv.step`` (the prior lookup at the reference
-  frame, Eqs. 14-20 through the same ``sdo.reward`` functions, the ungated switch and the agreement
-  metric) on the states of ``batch`` reset envs, ``--k`` times in a ``lax.scan`` (each pass feeds its
-  bonus back into qpos by 1e-7 so XLA cannot hoist it); with ``env`` at the same batch it bounds what
-  the SDO terms cost inside a step (baseline and sdo runs execute the same program, so
+- ``sdo_terms``: only the SDO reward's part of ``ImitationEnv.step`` (``ImitationEnv.sdo_terms``: the prior
+  lookup at the reference frame, Eqs. 14-20, the ungated switch and the agreement metric) on the
+  states of ``batch`` reset envs, ``--k`` times in a ``lax.scan`` (each pass feeds its bonus back
+  into qpos by 1e-7 so XLA cannot hoist it); with ``env`` at the same batch it bounds what the SDO
+  terms cost inside a step (baseline and sdo runs execute the same program, so
   ``bench_ppo.py``'s ``sdo_overhead`` cannot show it);
 - ``ppo``: ``n_runs`` vmapped PPO updates of the paper's per-run config (2048 envs x 200 steps,
   4 x 32 minibatches), one update timed after a compiled warm-up.
@@ -105,20 +105,12 @@ def worker(args) -> dict:
                 return jax.lax.scan(body, s, None, length=K)[0]
             x0 = states
         elif mode == "sdo_terms":
-            from sdo import reward as sdo_reward  # noqa: PLC0415
-
             p = env.params
+            ok = jnp.bool_(True)
 
-            def terms(qpos, qvel, traj, t):  # the SDO lines of ImitationEnv.step
+            def terms(qpos, qvel, traj, t):  # ImitationEnv.step's SDO part, the frame the step lands on
                 t1 = jnp.minimum(t + 1, p.ref_len[traj] - 1)
-                d_state = sdo_reward.state_distance(qpos, qvel, p.prior_qpos[traj, t1], p.prior_qvel[traj, t1],
-                                                    p.s_q, p.s_qd, env.pos_idx, env.quat_idx, env.distance_weights)
-                c_gate = sdo_reward.reliability(p.E_lat[traj, t1], p.E_ref[traj, t1], sdo.lambda_ref,
-                                                sdo.tau_energy)
-                c = jnp.where(sdo.ungated > 0, jnp.float32(1.0), c_gate)
-                valid = p.valid[traj, t1]
-                bonus = sdo_reward.sdo_bonus(c, d_state, sdo.beta, sdo.tau_distance, valid)
-                agree = jnp.where(valid, sdo_reward.agreement(jnp.where(valid, d_state, 0.0), sdo.tau_distance), 0.0)
+                bonus, _, agree = env.sdo_terms(p, qpos, qvel, traj, t1, ok, sdo)
                 return bonus + 1e-9 * agree  # keeps the agreement metric live
 
             traj_b, t_b = states.info["traj"], states.info["t"]

@@ -367,6 +367,20 @@ class ImitationEnv:
         metrics = {k: z for k in METRIC_KEYS}
         return State(data=data, obs=obs, reward=z, done=z, metrics=metrics, info=info)
 
+    def sdo_terms(self, p: EnvParams, qpos: jax.Array, qvel: jax.Array, traj: jax.Array, t1: jax.Array,
+                  finite: jax.Array, sdo: SDOParams) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """The SDO bonus (Eqs. 14-20; Eq. 22 when ``sdo.ungated``) of one env against the prior entry at
+        reference frame ``t1`` (the frame the step lands on), with its confidence ``c`` and agreement
+        ``a`` (Eq. 19; 0 where the prior entry is invalid or the state is not finite)."""
+        d_state = sdo_reward.state_distance(qpos, qvel, p.prior_qpos[traj, t1], p.prior_qvel[traj, t1],
+                                            p.s_q, p.s_qd, self.pos_idx, self.quat_idx, self.distance_weights)
+        c_gate = sdo_reward.reliability(p.E_lat[traj, t1], p.E_ref[traj, t1], sdo.lambda_ref, sdo.tau_energy)
+        c = jnp.where(sdo.ungated > 0, jnp.float32(1.0), c_gate)
+        valid = p.valid[traj, t1] & finite
+        bonus = sdo_reward.sdo_bonus(c, d_state, sdo.beta, sdo.tau_distance, valid)
+        agree = jnp.where(valid, sdo_reward.agreement(jnp.where(valid, d_state, 0.0), sdo.tau_distance), 0.0)
+        return bonus, c, agree
+
     def step(self, state: State, action: jax.Array, sdo: SDOParams, params: EnvParams | None = None) -> State:
         p = self.params if params is None else params
         cfg = self.cfg
@@ -390,14 +404,7 @@ class ImitationEnv:
         r_mimic, _ = mimic_reward(cfg.mimic, sim, ref, self.pos_idx, self.quat_idx, action)
         r_mimic = jnp.where(finite, r_mimic, 0.0)
 
-        # SDO bonus (Eqs. 14-20) against the prior entry at the reference frame the step lands on.
-        d_state = sdo_reward.state_distance(qpos, qvel, p.prior_qpos[traj, t1], p.prior_qvel[traj, t1],
-                                            p.s_q, p.s_qd, self.pos_idx, self.quat_idx, self.distance_weights)
-        c_gate = sdo_reward.reliability(p.E_lat[traj, t1], p.E_ref[traj, t1], sdo.lambda_ref, sdo.tau_energy)
-        c = jnp.where(sdo.ungated > 0, jnp.float32(1.0), c_gate)
-        valid = p.valid[traj, t1] & finite
-        bonus = sdo_reward.sdo_bonus(c, d_state, sdo.beta, sdo.tau_distance, valid)
-        agree = jnp.where(valid, sdo_reward.agreement(jnp.where(valid, d_state, 0.0), sdo.tau_distance), 0.0)
+        bonus, c, agree = self.sdo_terms(p, qpos, qvel, traj, t1, finite, sdo)
         reward = jnp.where(sdo.beta > 0, r_mimic + bonus, r_mimic)  # Eq. 6; beta = 0 -> exactly r_mimic
 
         z = qpos[2]
