@@ -102,6 +102,7 @@ def compare_pair(a: dict, b: dict) -> dict:
     return dict(condition=a["cfg"]["condition"], seed=a["cfg"]["seed"], keys=[a["key"], b["key"]],
                 devices=[a["results"].get("device"), b["results"].get("device")],
                 group_sizes=[a["results"].get("group_size"), b["results"].get("group_size")],
+                group_keys=[a["results"].get("group_keys"), b["results"].get("group_keys")],
                 results=res, all_results_identical=all(v["identical"] for v in res.values()),
                 updates_compared=n, updates_a=len(a["curves"]), updates_b=len(b["curves"]),
                 first_differing_update=first_diff, max_rel_diff_train_mimic_return=max_rel)

@@ -354,6 +354,9 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         out.update(zero_action_return=ev0["eval_return"], zero_action_episode_length=ev0["eval_episode_length"])
         out.update(total_timesteps=int(total * ppo.num_envs * ppo.num_steps), updates=int(total),
                    references=refs, sdo=sdo_vals[i], device=device, group_size=len(ctxs),
+                   # the runs that shared this vmapped program, in order: a run's floats depend on
+                   # its group (XLA batches differently), so this belongs to its provenance
+                   group_keys=[x.key for x in ctxs],
                    sps_aggregate=float(res.sps), compile_s=float(res.compile_s),
                    wall_s=float(time.perf_counter() - t_start),
                    train_mimic_return_final=last.get("train/mimic_return"),

@@ -102,6 +102,9 @@ def test_ungated_equals_sdo_with_unit_gain(setup, sdo_run, baseline_run):
 
 
 def test_vmapped_runs_equal_single_runs(setup, sdo_run):
+    """A run trained alone equals the same run inside a vmapped group to float rounding (not bit for
+    bit: XLA batches the group's arithmetic differently, about 1e-6 in the weights after 5 updates).
+    Runs never share statistics. Results therefore record their group (``group_keys``)."""
     env, trainer, params = setup
     init = trainer.compiled_init(False)
     chunk = trainer.compiled_chunk(CHUNK, False)

@@ -309,6 +309,7 @@ def test_reevaluate_script_reproduces_the_stage_evaluator(reference):
         assert row["check_eval_episode_length"] == res["eval_episode_length"], row
         assert row["eval_episodes"] >= 4 and math.isfinite(row["eval_return"])
         assert math.isfinite(row["zero_action_return"])
+        assert row["key"] in res["group_keys"] and len(res["group_keys"]) == res["group_size"]
     assert got["paired"]["seeds"] == sorted({x.seed for x in formal})
     assert set(got["paired"]["comparisons"]) == {"return", "episode_length"}
     # a store without the stage's policies is refused with one line and exit 2
