@@ -51,10 +51,23 @@ CONFIGS = {
     "ppo_n10_i2l2": ("ppo", 2048, 2, 2, "", {"n_runs": 10}),
     "sdo_terms_b20480": ("sdo_terms", 20480, 2, 2, "", {}),
     "phys_b20480_i2l2": ("physics", 20480, 2, 2, "", {}),
+    # session 6: where inside mjx.step the time goes, then the knobs that keep the physics
+    # (batch size, XLA flags) and one that changes it (the solver), each labelled in the row
+    "stages_b20480_i2l2": ("stages", 20480, 2, 2, "", {}),
+    "phys_b10240_i2l2": ("physics", 10240, 2, 2, "", {}),
+    "phys_b40960_i2l2": ("physics", 40960, 2, 2, "", {}),
+    "phys_b81920_i2l2": ("physics", 81920, 2, 2, "", {}),
+    "phys_b20480_i2l2_triton": ("physics", 20480, 2, 2, TRITON, {}),
+    "phys_b20480_i2l2_cg": ("physics", 20480, 2, 2, "", {"solver": "CG"}),
 }
 
+# mjx.step's parts in the order it runs them (mujoco.mjx._src.forward.forward / fwd_position / euler);
+# fwd_velocity, fwd_actuation and fwd_acceleration are each timed whole
+STAGES = ("kinematics", "com_pos", "crb", "factor_m", "collision", "make_constraint", "transmission",
+          "fwd_velocity", "fwd_actuation", "fwd_acceleration", "solve", "euler")
 
-def _env(dataset: str, iters: int, ls: int):
+
+def _env(dataset: str, iters: int, ls: int, solver: str | None = None):
     from sdo.config import EnvConfig
     from sdo.control.env import ImitationEnv, reference_from_trajectory
     from sdo.data.dataset import MotionDataset
@@ -67,7 +80,10 @@ def _env(dataset: str, iters: int, ls: int):
     ref = reference_from_trajectory(ds.trajectories[name])
     cfg = EnvConfig(solver_iterations=iters, ls_iterations=ls)
     prior = synthetic_prior(ref, ds.layout.nq, ds.layout.nv)
-    return ImitationEnv(cfg, ds.model_xml, ds.layout, [ref], [prior]), cfg
+    xml = ds.model_xml
+    if solver:  # a physics-changing knob: the row says so (``physics_changed``)
+        xml = xml.replace('solver="Newton"', f'solver="{solver}"')
+    return ImitationEnv(cfg, xml, ds.layout, [ref], [prior]), cfg
 
 
 def worker(args) -> dict:
@@ -88,9 +104,14 @@ def worker(args) -> dict:
                                                             peer_batch=1024))
         return dict(name=args.name, mode=mode, batch=2048, sps=sps, reason=reason, peer=info,
                     device=str(jax.devices()[0].device_kind))
-    env, cfg = _env(args.dataset, iters, ls)
+    env, cfg = _env(args.dataset, iters, ls, extra.get("solver"))
     out = dict(name=args.name, mode=mode, batch=batch, solver_iterations=iters, ls_iterations=ls,
-               xla_flags=flags, device=str(jax.devices()[0].device_kind), substeps=cfg.substeps)
+               xla_flags=flags, device=str(jax.devices()[0].device_kind), substeps=cfg.substeps,
+               solver=int(env.mj_model.opt.solver),  # mjtSolver: 1 CG, 2 Newton
+               physics_changed=sorted(k for k in ("solver",) if k in extra))
+    if mode == "stages":
+        out.update(_stages(env, batch, args.k, args.repeats))
+        return out
     if mode in ("env", "physics", "sdo_terms"):
         keys = jax.random.split(jax.random.PRNGKey(0), batch)
         states = jax.jit(jax.vmap(env.reset))(keys)
@@ -167,6 +188,45 @@ def worker(args) -> dict:
         out.update(sps=r2.sps, compile_s=r1.compile_s, wall_s=time.perf_counter() - t0, n_runs=n,
                    sps_per_run=r2.sps / n, failures=r2.failures)
     return out
+
+
+def _stages(env, batch: int, K: int, repeats: int) -> dict:
+    """Time each part of ``mjx.step`` alone: ``K`` applications in a ``lax.scan`` on ``batch`` envs whose
+    data come from one full step (every field the part reads is set). Also the whole ``mjx.step``
+    under the same conditions, so the parts' sum can be checked against it."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    m = env.model
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    d0 = jax.jit(jax.vmap(env.reset))(keys).data
+    d0 = jax.jit(jax.vmap(lambda d: mjx.step(m, d.replace(ctrl=jnp.zeros_like(d.ctrl) + 0.1))))(d0)
+    jax.block_until_ready(d0)
+    fns = {name: getattr(mjx, name) for name in STAGES}
+    fns["step"] = mjx.step
+    rows, total = {}, 0.0
+    for name, fn in fns.items():
+        def run(d, fn=fn):
+            return jax.lax.scan(lambda d, _: (jax.vmap(lambda x: fn(m, x))(d), None), d, None, length=K)[0]
+        t0 = time.perf_counter()
+        f = jax.jit(run).lower(d0).compile()
+        c = time.perf_counter() - t0
+        jax.block_until_ready(f(d0))
+        walls = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(d0))
+            walls.append(time.perf_counter() - t0)
+        ns = 1e9 * min(walls) / (K * batch)  # per env and call
+        rows[name] = dict(ns_per_env=ns, compile_s=c)
+        if name != "step":
+            total += ns
+    for name in STAGES:
+        rows[name]["share_of_parts"] = rows[name]["ns_per_env"] / total
+    step_ns = rows["step"]["ns_per_env"]
+    return dict(stages=rows, parts_sum_ns=total, step_ns=step_ns, parts_over_step=total / step_ns,
+                sps=1e9 / (step_ns * env.cfg.substeps), k=K)
 
 
 def main(argv=None) -> None:

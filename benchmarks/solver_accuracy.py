@@ -6,7 +6,8 @@
 From the same ``--envs`` reference states (random reference-state initialisation, seed 0) and the same
 random torque sequence (N(0, 0.3^2), clipped), the env is stepped ``--steps`` control steps (x 5
 physics substeps) under each solver setting, and its joint positions are compared with a converged
-solve (Newton, 50 iterations, 50 line-search steps): RMS hinge-angle difference (rad) and root
+solve (Newton, 50 iterations, 50 line-search steps); Newton settings and, since session 6, CG (the
+other solver MJX has, cheaper per iteration): RMS hinge-angle difference (rad) and root
 position difference (m) after 1, 5, 10, 20 and ``--steps`` control steps, the fraction of envs whose state
 went non-finite, and the env's own termination rate. Episode resets are switched off (the
 comparison follows one trajectory per env). Divergence of a falling body grows with time whatever the
@@ -26,10 +27,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-SETTINGS = [(50, 50), (4, 4), (2, 2), (1, 2), (1, 4)]
+# (solver, iterations, line-search iterations); the key of a Newton setting is i{I}l{L}, of CG cg_i{I}l{L}
+SETTINGS = [("Newton", 50, 50), ("Newton", 4, 4), ("Newton", 2, 2), ("Newton", 1, 2), ("Newton", 1, 4),
+            ("CG", 2, 2), ("CG", 4, 4)]
 
 
-def rollout(dataset: str, iters: int, ls: int, n_envs: int, steps: int, seed: int):
+def _key(solver: str, i: int, ls: int) -> str:
+    return f"i{i}l{ls}" if solver == "Newton" else f"{solver.lower()}_i{i}l{ls}"
+
+
+def rollout(dataset: str, solver: str, iters: int, ls: int, n_envs: int, steps: int, seed: int):
     import jax
     import jax.numpy as jnp
 
@@ -40,7 +47,12 @@ def rollout(dataset: str, iters: int, ls: int, n_envs: int, steps: int, seed: in
     ds = MotionDataset.load(dataset)
     name = (ds.roles.get("formal") or tuple(ds.trajectories))[0]
     ref = reference_from_trajectory(ds.trajectories[name])
-    env = ImitationEnv(EnvConfig(solver_iterations=iters, ls_iterations=ls, episode_steps=10**6), ds.model_xml,
+    xml = ds.model_xml
+    if solver != "Newton":
+        if 'solver="Newton"' not in xml:
+            raise SystemExit(f"{dataset}: model_xml has no solver=\"Newton\" option to replace")
+        xml = xml.replace('solver="Newton"', f'solver="{solver}"')
+    env = ImitationEnv(EnvConfig(solver_iterations=iters, ls_iterations=ls, episode_steps=10**6), xml,
                        ds.layout, [ref])
     states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), n_envs))
     acts = jnp.clip(0.3 * jax.random.normal(jax.random.PRNGKey(seed + 1), (steps, n_envs, env.action_size)), -1, 1)
@@ -68,7 +80,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     import jax
 
-    runs = {f"i{i}l{l}": rollout(args.dataset, i, l, args.envs, args.steps, args.seed) for i, l in SETTINGS}
+    runs = {_key(sv, i, l): rollout(args.dataset, sv, i, l, args.envs, args.steps, args.seed) for sv, i, l in SETTINGS}
     ref_q, ref_alive = runs["i50l50"][0], runs["i50l50"][1]
     out = dict(dataset=args.dataset, envs=args.envs, steps=args.steps, seed=args.seed, reference="i50l50",
                device=str(jax.devices()[0]), jax=jax.__version__, python=platform.python_version(), settings={})

@@ -11,6 +11,7 @@
 #   bench    benchmarks/bench_ppo.py (10 vmapped runs, Brax peer) into $OUT/ppo_throughput.json
 #            (BENCH_FIRST=1: before the stages instead)
 #   profile  benchmarks/profile_env.py's env step, its physics alone and the SDO terms alone -> $OUT/profile_gpu.jsonl
+#            (PROFILE_ONLY="NAME ...": those configurations instead, in that order)
 #   reeval   scripts/reevaluate.py on REEVAL_STAGE's (default formal) stored policies with 512 envs and
 #            --check -> $OUT/reeval_<stage>_e512.json; the policies come from the carried
 #            gpu_policies/*.tar.gz (carry the formal ones only: the call must stay under 64 MiB)
@@ -82,7 +83,7 @@ for extra in "${@:2}"; do
     bench) [ -z "${BENCH_FIRST:-}" ] && run_bench ;;
     profile)
       timeout "${PROFILE_TIMEOUT:-200}" python3 benchmarks/profile_env.py --dataset data/dataset.npz \
-        --only env_b20480_i2l2 phys_b20480_i2l2 sdo_terms_b20480 --budget-s "${PROFILE_TIMEOUT:-200}" --out "$OUT/profile_gpu.jsonl" 2>&1 | tail -3 ;;
+        --only ${PROFILE_ONLY:-env_b20480_i2l2 phys_b20480_i2l2 sdo_terms_b20480} --budget-s "${PROFILE_TIMEOUT:-200}" --out "$OUT/profile_gpu.jsonl" 2>&1 | tail -3 ;;
     reeval)
       st="${REEVAL_STAGE:-formal}"
       for t in gpu_policies/*.tar.gz; do [ -f "$t" ] && tar -xzf "$t" -C $STORE; done
