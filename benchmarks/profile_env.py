@@ -59,6 +59,8 @@ CONFIGS = {
     "phys_b81920_i2l2": ("physics", 81920, 2, 2, "", {}),
     "phys_b20480_i2l2_triton": ("physics", 20480, 2, 2, TRITON, {}),
     "phys_b20480_i2l2_cg": ("physics", 20480, 2, 2, "", {"solver": "CG"}),
+    # CG 4 / 4 is as close to a converged solve as Newton 2 / 2 (solver_accuracy_cpu.json)
+    "phys_b20480_i4l4_cg": ("physics", 20480, 4, 4, "", {"solver": "CG"}),
 }
 
 # mjx.step's parts in the order it runs them (mujoco.mjx._src.forward.forward / fwd_position / euler);
