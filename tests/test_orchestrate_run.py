@@ -121,6 +121,20 @@ def test_grouping_into_tasks(tmp_path, reference):
     assert [r.status for r in p.runs if r.stage == "predictor"] == ["done"]
 
 
+def test_paired_arms_share_a_task(tmp_path, reference):
+    # formal: conditions baseline and sdo x seeds 0, 1 with group_size 2 -> one task per seed holding
+    # both arms (one program, one machine), not one task per condition
+    d = workdir(tmp_path)
+    shutil.copytree(reference / "runs", d / "runs")
+    shutil.copytree(reference / "locks", d / "locks")
+    for r in plan_of(d).runs:
+        if r.stage == "formal":
+            shutil.rmtree(d / "runs" / r.key)
+    tasks = plan_of(d).tasks()
+    assert [[(r.stage, r.seed, r.condition) for r in t] for t in tasks] == [
+        [("formal", 0, "baseline"), ("formal", 0, "sdo")], [("formal", 1, "baseline"), ("formal", 1, "sdo")]]
+
+
 def test_sigkill_then_resume(tmp_path, reference):
     d = workdir(tmp_path)
     proc = popen(d, "pipeline.yaml", "--executor", "inprocess", SDO_FAKE_STEP_S="0.05")

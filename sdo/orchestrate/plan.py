@@ -154,12 +154,17 @@ class Plan:
         return [r for r in self.runs if r.status in RUNNABLE]
 
     def tasks(self) -> list[list[PlannedRun]]:
-        """Runnable runs grouped by stage (and round) into chunks of the stage's ``group_size``."""
+        """Runnable runs grouped by stage (and round) into chunks of the stage's ``group_size``.
+
+        Runs are ordered seed first, so the conditions of one seed (the arms of a paired comparison)
+        land in the same task whenever ``group_size`` holds them: one vmapped program on one machine.
+        Session 5 measured a seed's result moving by several points between GPU models, which a pair
+        split across two machines would add to the paired difference."""
         out = []
         for sp in self.stages.values():
             ready = [r for r in sp.runs if r.status in RUNNABLE]
             size = sp.spec.model.resources.group_size
-            ready.sort(key=lambda r: (r.round or 0, r.condition, canonical_json(r.params), r.seed))
+            ready.sort(key=lambda r: (r.round or 0, r.seed, r.condition, canonical_json(r.params)))
             by_round: dict[Any, list[PlannedRun]] = {}
             for r in ready:
                 by_round.setdefault(r.round, []).append(r)
