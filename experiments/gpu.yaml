@@ -9,6 +9,9 @@
 # converged solve after 20 control steps (0.0047 at 4 / 4; reports/bench/solver_accuracy_cpu.json).
 # It is what lets the formal study's 20M-step arm finish inside one 10-minute GPU call; both arms
 # (and every run of a stage) share the same physics.
+# A new study may choose `env: {solver: CG, solver_iterations: 4, ls_iterations: 4}` instead: as far
+# from converged as Newton 2 / 2 and 20 % faster physics on an H200 (reports/README.md, Session 6);
+# this one keeps Newton so its stored runs stay valid.
 study: sdo-gpu
 stages:
   - kind: dataset

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
 
 
 class Strict(BaseModel):
@@ -159,7 +159,20 @@ class EnvConfig(Strict):
     orientation_tolerance: float = 1.0  # radians of root-orientation error before termination
     solver_iterations: int = 4
     ls_iterations: int = 4
+    # the constraint solver; None keeps the model's own (the exported humanoid's is Newton). CG at 4 / 4
+    # is about as far from a converged solve as Newton at 2 / 2 and 20 % faster on an H200
+    # (reports/README.md, Session 6)
+    solver: Literal["Newton", "CG"] | None = None
     mimic: MimicConfig = Field(default_factory=MimicConfig)
+
+    @model_serializer(mode="wrap")
+    def _identity_stable(self, handler):
+        # a field added after runs were stored stays out of the dump while unset, so the resolved
+        # config, and with it every stored run's key, is what it was before the field existed
+        out = handler(self)
+        if isinstance(out, dict) and out.get("solver") is None:
+            out.pop("solver", None)
+        return out
 
 
 class PPOConfig(Strict):

@@ -166,3 +166,26 @@ def test_bad_inputs_raise(env):
                                            np.ones(11), np.ones(10)))
     with pytest.raises(ValueError, match=r"references\[0\]\.qvel"):
         env.make_params([ref._replace(qvel=ref.qvel[:, :5])])
+
+
+def test_solver_choice_reaches_the_model_and_stays_out_of_old_identities():
+    import mujoco
+
+    from sdo.orchestrate.spec import sha256_json
+
+    m = tiny_model()
+    refs = [kinematic_reference(m, tiny_qpos(60), 0.01, SITES)]
+    sites = MimicConfig(sites=["upper_body", "right_foot", "left_foot", "head"])
+    kept = ImitationEnv(EnvConfig(mimic=sites), tiny_xml(), tiny_layout(), refs, reset_margin=20)
+    cg = ImitationEnv(EnvConfig(mimic=sites, solver="CG", solver_iterations=3), tiny_xml(), tiny_layout(), refs,
+                      reset_margin=20)
+    assert kept.mj_model.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON  # the MJCF's own
+    assert cg.mj_model.opt.solver == mujoco.mjtSolver.mjSOL_CG and cg.mj_model.opt.iterations == 3
+    assert int(cg.model.opt.solver) == int(mujoco.mjtSolver.mjSOL_CG)  # what MJX steps with
+    # unset, the field is not in the dump (stored runs keep their keys); set, it changes the identity
+    base = EnvConfig().model_dump(mode="json")
+    assert "solver" not in base and EnvConfig.model_validate(base) == EnvConfig()
+    dumped = EnvConfig(solver="CG").model_dump(mode="json")
+    assert dumped["solver"] == "CG" and sha256_json(dumped) != sha256_json(base)
+    with pytest.raises(Exception, match="solver"):
+        EnvConfig(solver="PGS")

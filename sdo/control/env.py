@@ -7,7 +7,8 @@ so one compiled program serves any references of the same shapes; ``env.params``
 Design (paper Sec. 3.2, LocoMuJoCo 1.0 conventions; see stack-facts.md):
 
 - Physics: ``physics_dt`` (0.002 s) x ``substeps`` (5) = 100 Hz control; the MuJoCo model's solver
-  iterations / line-search iterations are set from ``EnvConfig`` before ``mjx.put_model``.
+  iterations / line-search iterations (and the solver itself, when ``EnvConfig.solver`` is set) are
+  set from ``EnvConfig`` before ``mjx.put_model``.
 - Reset (random reference-state initialisation): a uniformly drawn reference trajectory and a
   uniformly drawn start frame ``t0 in [0, L - 1 - m)`` with ``m = min(reset_margin, L // 2)`` frames of
   room, so an episode never starts at the reference's end; the simulated state is the reference's
@@ -209,6 +210,8 @@ class ImitationEnv:
         mj.opt.timestep = cfg.physics_dt
         mj.opt.iterations = cfg.solver_iterations
         mj.opt.ls_iterations = cfg.ls_iterations
+        if cfg.solver is not None:
+            mj.opt.solver = getattr(mujoco.mjtSolver, f"mjSOL_{cfg.solver.upper()}")
         if (mj.nq, mj.nv) != (layout.nq, layout.nv):
             raise _err(f"model has nq={mj.nq}, nv={mj.nv} but layout says nq={layout.nq}, nv={layout.nv}")
         if mj.nu == 0:
