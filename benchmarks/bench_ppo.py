@@ -110,7 +110,8 @@ def build_setup(args):
         ref = synthetic_reference(m, args.ref_frames, layout.site_names)
         cfg = EnvConfig(episode_steps=args.episode_steps)
         source = "build_humanoid_xml + synthetic reference"
-    cfg = cfg.model_copy(update=dict(solver_iterations=args.solver_iterations, ls_iterations=args.ls_iterations))
+    cfg = cfg.model_copy(update=dict(solver_iterations=args.solver_iterations, ls_iterations=args.ls_iterations,
+                                     solver=args.solver))
     prior = synthetic_prior(ref, layout.nq, layout.nv)
     env = ImitationEnv(cfg, xml, layout, [ref], [prior])
     return env, cfg, source
@@ -152,6 +153,7 @@ def measure_ours(args) -> dict:
                     update_epochs=pc.update_epochs, hidden=hidden, updates_timed=args.updates,
                     episode_steps=env_cfg.episode_steps, physics_dt=env_cfg.physics_dt, substeps=env_cfg.substeps,
                     solver_iterations=env_cfg.solver_iterations, ls_iterations=env_cfg.ls_iterations,
+                    solver=env_cfg.solver or "model's (Newton)",
                     model=source, nq=env.layout.nq, nv=env.layout.nv, nu=env.action_size,
                     ncon_pairs=int(env.mj_model.npair), ngeom=int(env.mj_model.ngeom))
     return dict(out=out, settings=settings)
@@ -206,6 +208,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--ref-frames", type=int, default=1200)
     ap.add_argument("--solver-iterations", type=int, default=4)
     ap.add_argument("--ls-iterations", type=int, default=4)
+    ap.add_argument("--solver", choices=["Newton", "CG"], default=None, help="EnvConfig.solver (default: the model's)")
     ap.add_argument("--dataset", type=str, default=None)
     ap.add_argument("--tiny", action="store_true", help="CPU smoke test on the tests' tiny model")
     ap.add_argument("--no-peer", action="store_true")

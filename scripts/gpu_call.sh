@@ -43,16 +43,18 @@ done
 run_bench() {
   # our PPO (10 vmapped runs, the paper's per-run config) at the study's solver settings, with the
   # Brax peer in the same process (one JSON: ppo_throughput.json), then at each setting of
-  # BENCH_ALSO ("I/L" pairs, default the paper-era 4/4) without the peer; each JSON is written as
+  # BENCH_ALSO ("I/L" pairs, "cgI/L" for the CG solver; default the paper-era 4/4) without the peer; each JSON is written as
   # soon as it has numbers
   local it="${BENCH_SOLVER:-2/2}"
   timeout "${BENCH_TIMEOUT:-300}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 1 \
     --repeats 1 --solver-iterations "${it%/*}" --ls-iterations "${it#*/}" --peer-steps "${PEER_STEPS:-4000000}" \
     --out "$OUT/ppo_throughput.json" 2>&1 | tail -12
   for it in ${BENCH_ALSO-4/4}; do
+    local sv=() tag=""  # "cg4/4": the CG solver at 4 / 4 (EnvConfig.solver)
+    if [[ "$it" == cg* ]]; then it=${it#cg}; sv=(--solver CG); tag=cg_; fi
     timeout "${BENCH_TIMEOUT:-300}" python3 benchmarks/bench_ppo.py --dataset data/dataset.npz --n-runs 10 --updates 1 \
-      --repeats 1 --no-peer --solver-iterations "${it%/*}" --ls-iterations "${it#*/}" \
-      --out "$OUT/ppo_i${it%/*}l${it#*/}.json" 2>&1 | tail -3
+      --repeats 1 --no-peer --solver-iterations "${it%/*}" --ls-iterations "${it#*/}" "${sv[@]}" \
+      --out "$OUT/ppo_${tag}i${it%/*}l${it#*/}.json" 2>&1 | tail -3
   done
 }
 EXTRAS=" ${*:2} "

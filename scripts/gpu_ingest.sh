@@ -6,7 +6,7 @@
 #     the next gpu_call.sh continues from),
 #   * keeps the trained policies (policies.tar.gz) in the git-ignored gpu_policies/,
 #   * copies the benchmark JSONs (ppo_throughput.json -> reports/bench/ppo_throughput.json,
-#     ppo_i*.json, profile_gpu.jsonl; reeval_*.json -> reports/formal/reeval/gpu_*.json) and the call's gpu.txt / wall.txt / stages.log into
+#     ppo_i*.json, ppo_cg_*.json, profile_gpu.jsonl; reeval_*.json -> reports/formal/reeval/gpu_*.json) and the call's gpu.txt / wall.txt / stages.log into
 #     reports/formal/calls/<UTC time>/,
 #   * syncs the runs into MLflow (./mlflow.db unless MLFLOW_TRACKING_URI is set; --no-sync skips it) and
 #     rebuilds reports/formal with sdo-report.
@@ -32,7 +32,7 @@ for f in gpu.txt wall.txt stages.log; do [ -f "$SRC/$f" ] && put "$SRC/$f" "$CAL
 # with every later call and push it past its 64 MiB
 [ -f "$SRC/policies.tar.gz" ] && put "$SRC/policies.tar.gz" "gpu_policies/$STAMP.tar.gz"
 [ -f "$SRC/ppo_throughput.json" ] && put "$SRC/ppo_throughput.json" reports/bench/ppo_throughput.json
-for f in "$SRC"/ppo_i*.json "$SRC"/profile_gpu.jsonl; do [ -f "$f" ] && put "$f" "reports/bench/$(basename "$f")"; done
+for f in "$SRC"/ppo_i*.json "$SRC"/ppo_cg_*.json "$SRC"/profile_gpu.jsonl; do [ -f "$f" ] && put "$f" "reports/bench/$(basename "$f")"; done
 for f in "$SRC"/reeval_*.json; do [ -f "$f" ] && put "$f" "reports/formal/reeval/gpu_$(basename "$f" | sed 's/^reeval_//')"; done
 if [ -f "$SRC/store.tar.gz" ]; then
   tar -tzf "$SRC/store.tar.gz" > /dev/null || { echo "error: $SRC/store.tar.gz: not a readable archive" >&2; exit 2; }
