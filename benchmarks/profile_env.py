@@ -18,6 +18,9 @@ budget ends is recorded as skipped. Modes:
   into qpos by 1e-7 so XLA cannot hoist it); with ``env`` at the same batch it bounds what the SDO
   terms cost inside a step (baseline and sdo runs execute the same program, so
   ``bench_ppo.py``'s ``sdo_overhead`` cannot show it);
+- ``stages``: each part of ``mjx.step`` (``STAGES``, in the order MJX runs them) jitted alone, ``--k``
+  applications on ``batch`` envs whose data come from one full step, and the whole ``mjx.step`` the
+  same way: ns per env and call, each part's share of their sum, and the sum over the whole step;
 - ``ppo``: ``n_runs`` vmapped PPO updates of the paper's per-run config (2048 envs x 200 steps,
   4 x 32 minibatches), one update timed after a compiled warm-up.
 
