@@ -83,12 +83,10 @@ def _env(dataset: str, iters: int, ls: int, solver: str | None = None):
     ds = MotionDataset.load(dataset)
     name = (ds.roles.get("formal") or tuple(ds.trajectories))[0]
     ref = reference_from_trajectory(ds.trajectories[name])
-    cfg = EnvConfig(solver_iterations=iters, ls_iterations=ls)
+    # solver: a physics-changing knob (EnvConfig.solver); the row says so (``physics_changed``)
+    cfg = EnvConfig(solver_iterations=iters, ls_iterations=ls, solver=solver)
     prior = synthetic_prior(ref, ds.layout.nq, ds.layout.nv)
-    xml = ds.model_xml
-    if solver:  # a physics-changing knob: the row says so (``physics_changed``)
-        xml = xml.replace('solver="Newton"', f'solver="{solver}"')
-    return ImitationEnv(cfg, xml, ds.layout, [ref], [prior]), cfg
+    return ImitationEnv(cfg, ds.model_xml, ds.layout, [ref], [prior]), cfg
 
 
 def worker(args) -> dict:

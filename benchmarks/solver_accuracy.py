@@ -47,13 +47,8 @@ def rollout(dataset: str, solver: str, iters: int, ls: int, n_envs: int, steps: 
     ds = MotionDataset.load(dataset)
     name = (ds.roles.get("formal") or tuple(ds.trajectories))[0]
     ref = reference_from_trajectory(ds.trajectories[name])
-    xml = ds.model_xml
-    if solver != "Newton":
-        if 'solver="Newton"' not in xml:
-            raise SystemExit(f"{dataset}: model_xml has no solver=\"Newton\" option to replace")
-        xml = xml.replace('solver="Newton"', f'solver="{solver}"')
-    env = ImitationEnv(EnvConfig(solver_iterations=iters, ls_iterations=ls, episode_steps=10**6), xml,
-                       ds.layout, [ref])
+    env = ImitationEnv(EnvConfig(solver_iterations=iters, ls_iterations=ls, episode_steps=10**6, solver=solver),
+                       ds.model_xml, ds.layout, [ref])
     states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), n_envs))
     acts = jnp.clip(0.3 * jax.random.normal(jax.random.PRNGKey(seed + 1), (steps, n_envs, env.action_size)), -1, 1)
     sdo = SDOParams.from_config(SDOConfig())
