@@ -163,6 +163,10 @@ class EnvConfig(Strict):
     # is about as far from a converged solve as Newton at 2 / 2 and 20 % faster on an H200
     # (reports/README.md, Session 6)
     solver: Literal["Newton", "CG"] | None = None
+    # the physics implementation (sdo/control/physics.py): MJX's JAX one (None, the default) or MuJoCo
+    # Warp (needs warp-lang and a CUDA GPU; about 3x the JAX rate at 4 / 4 iterations on one H100).
+    # Unset stays out of the resolved config, so runs stored before the field existed keep their keys
+    backend: Literal["jax", "warp"] | None = None
     mimic: MimicConfig = Field(default_factory=MimicConfig)
 
     @model_serializer(mode="wrap")
@@ -170,8 +174,10 @@ class EnvConfig(Strict):
         # a field added after runs were stored stays out of the dump while unset, so the resolved
         # config, and with it every stored run's key, is what it was before the field existed
         out = handler(self)
-        if isinstance(out, dict) and out.get("solver") is None:
-            out.pop("solver", None)
+        if isinstance(out, dict):
+            for k in ("solver", "backend"):
+                if out.get(k) is None:
+                    out.pop(k, None)
         return out
 
 

@@ -217,9 +217,10 @@ def _prior_arrays(ctx: RunContext, ds, name: str):
     return PriorArrays(pr.target_qpos, pr.target_qvel, pr.E_lat, pr.E_ref, pr.valid, pr.s_q, pr.s_qd)
 
 
-def control_env(ctx: RunContext, role: str):
+def control_env(ctx: RunContext, role: str, group_size: int = 1):
     """The imitation env (and its PPO trainer) for a control run; cached so that runs and stages
-    that share references and settings share one compiled program."""
+    that share references and settings share one compiled program. ``group_size`` runs are stepped
+    at once (the Warp backend sizes its contact buffers for all their envs)."""
     from sdo.control.env import ImitationEnv
     from sdo.control.ppo import make_train
 
@@ -232,12 +233,13 @@ def control_env(ctx: RunContext, role: str):
     if unknown:
         raise RunFailed(f"env.references: {unknown} not in the dataset")
     cal = _artifact(ctx.inputs["calibration"], "calibration.npz")
+    worlds = max(group_size * cfg.ppo.num_envs, cfg.eval.num_envs) if cfg.env.backend == "warp" else None
     key = (ds.sha256(), tuple(refs), cfg.env.model_dump_json(), cfg.ppo.model_dump_json(), str(cal.resolve()),
-           (cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot))
+           (cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot), worlds)
     if key not in _ENVS:
         priors = [_prior_arrays(ctx, ds, r) for r in refs]
         env = ImitationEnv(cfg.env, ds.model_xml, ds.layout, [ds.trajectories[r] for r in refs], priors,
-                           distance_weights=(cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot))
+                           distance_weights=(cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot), worlds=worlds)
         _ENVS.clear()  # one env at a time per process keeps memory flat
         _ENVS[key] = (env, make_train(cfg.ppo, env), refs)
     return _ENVS[key]
@@ -298,7 +300,8 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
 
     from sdo.control.env import SDOParams
     from sdo.control.evaluate import evaluate
-    from sdo.control.ppo import policy_from_runner, restore_runner, serialize_policy, serialize_runner, train_many
+    from sdo.control.ppo import (policy_from_runner, restore_runner, restore_runners, serialize_policy,
+                                  serialize_runner, train_many)
 
     t_start = time.perf_counter()
     c0 = ctxs[0]
@@ -306,7 +309,7 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         for f in ("ppo", "env", "eval"):
             if getattr(c.cfg, f) != getattr(c0.cfg, f):
                 raise RunFailed(f"runs grouped into one task differ in {f!r} settings")
-    env, trainer, refs = control_env(c0, role)
+    env, trainer, refs = control_env(c0, role, len(ctxs))
     ppo = c0.cfg.ppo
     sdo_list, sdo_vals = zip(*[sdo_params_for(c) for c in ctxs])
     sdo = SDOParams.stack(list(sdo_list))
@@ -314,14 +317,20 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
 
     runner = None
     if steps[0] > 0:
-        template = jax.eval_shape(lambda k: trainer.init(k, env.params), rngs[0])
-        singles = [restore_runner(template, c.ckpt.latest()[1]) for c in ctxs]
-        runner = jax.tree.map(lambda *xs: jnp.stack(xs), *singles)
+        if env.backend == "warp":
+            # Warp keeps bookkeeping among the derived physics fields (awake counts) and fields shared
+            # by all worlds: those come from a fresh init of the same runs, the rest from the checkpoints
+            runner = restore_runners(trainer.compiled_init(True)(rngs, env.params),
+                                     [c.ckpt.latest()[1] for c in ctxs])
+        else:
+            template = jax.eval_shape(lambda k: trainer.init(k, env.params), rngs[0])
+            singles = [restore_runner(template, c.ckpt.latest()[1]) for c in ctxs]
+            runner = jax.tree.map(lambda *xs: jnp.stack(xs), *singles)
     total = ppo.num_updates
 
     def checkpoint_fn(update, r):
         for i, c in enumerate(ctxs):
-            c.ckpt.save(update, serialize_runner(jax.tree.map(lambda x: x[i], r)))
+            c.ckpt.save(update, serialize_runner(r, index=i))
             c.progress(update, total)
         if any(c.should_stop() for c in ctxs):
             raise Interrupted()
@@ -343,6 +352,12 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         if not all(math.isfinite(v) for v in ev.values()):
             results.append(RunFailed(f"evaluation produced non-finite values: {ev}"))
             continue
+        if ev.get("eval_overflow_steps", 0.0) > 0:
+            b = env.buffers or {}
+            results.append(RunFailed(f"evaluation: Warp contact/constraint buffers overflowed in "
+                                     f"{int(ev['eval_overflow_steps'])} env steps (naconmax={b.get('naconmax')}, "
+                                     f"njmax={b.get('njmax')})"))
+            continue
         # the same evaluator (same seed, same starts) on a policy that always outputs zero torque: the
         # floor a trained policy must clear
         zero_actor = jax.tree.map(jnp.zeros_like, actor)
@@ -357,6 +372,7 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
                    # the runs that shared this vmapped program, in order: a run's floats depend on
                    # its group (XLA batches differently), so this belongs to its provenance
                    group_keys=[x.key for x in ctxs],
+                   backend=env.backend, warp_buffers=env.buffers,
                    sps_aggregate=float(res.sps), compile_s=float(res.compile_s),
                    wall_s=float(time.perf_counter() - t_start),
                    train_mimic_return_final=last.get("train/mimic_return"),

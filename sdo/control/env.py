@@ -46,6 +46,7 @@ from mujoco import mjx
 
 from sdo import reward as sdo_reward
 from sdo.config import EnvConfig, SDOConfig
+from sdo.control import physics
 from sdo.control.mimic import MimicState, mimic_reward, site_velocity
 
 __all__ = [
@@ -138,8 +139,11 @@ class State:
 
 METRIC_KEYS = (
     "mimic", "sdo_bonus", "c", "a", "nan", "terminated", "truncated",
-    "ep_mimic_return", "ep_sdo_return", "ep_length",
+    "ep_mimic_return", "ep_sdo_return", "ep_length", "overflow",
 )
+
+# worlds a Warp env's contact buffers are sized for when the caller does not say (sdo/control/physics.py)
+DEFAULT_WARP_WORLDS = 65_536
 
 
 def _err(msg: str) -> ValueError:
@@ -201,8 +205,10 @@ class ImitationEnv:
     def __init__(self, cfg: EnvConfig, model_xml: str, layout: Any,
                  references: Sequence[ReferenceArrays | Any],
                  priors: Sequence[PriorArrays] | PriorArrays | None = None, *,
-                 reset_margin: int = 50, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)):
+                 reset_margin: int = 50, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+                 worlds: int | None = None, graph_mode: str | None = None):
         self.cfg = cfg
+        self.backend = cfg.backend or "jax"
         self.layout = layout
         self.reset_margin = int(reset_margin)
         self.distance_weights = tuple(float(w) for w in distance_weights)
@@ -217,8 +223,29 @@ class ImitationEnv:
         if mj.nu == 0:
             raise _err("model has no actuators (action size 0)")
         self.mj_model = mj
-        self.model = mjx.put_model(mj)
-        self._data0 = mjx.make_data(self.model)
+        self.worlds = None
+        self.buffers = None
+        if self.backend == "warp":
+            # Warp preallocates contact buffers for every world stepped at once (all runs x envs of a
+            # nested vmap) and constraint rows per world: sized from the model (sdo/control/physics.py)
+            problem = physics.backend_problem("warp")
+            if problem:
+                raise _err(f"EnvConfig.backend: {problem}")
+            self.worlds = int(worlds or DEFAULT_WARP_WORLDS)
+            self.buffers = physics.warp_buffer_sizes(mj, self.worlds)
+            gm = None
+            if graph_mode is not None:
+                from mujoco.mjx.warp import types as mjxw_types  # noqa: PLC0415 (exists only with warp-lang)
+                gm = getattr(mjxw_types.GraphMode, graph_mode)
+            model = mjx.put_model(mj, impl="warp", graph_mode=gm)
+            # Warp's per-world overflow printing off (it costs up to half the rate); overflow is read
+            # from data._impl.overflow instead (the "overflow" metric)
+            self.model = model.tree_replace({"opt._impl.warn_overflow": 0})
+            self._data0 = mjx.make_data(mj, impl="warp", naconmax=self.buffers["naconmax"],
+                                        njmax=self.buffers["njmax"])
+        else:
+            self.model = mjx.put_model(mj)
+            self._data0 = mjx.make_data(self.model)
         self.pos_idx = np.asarray(layout.pos_idx, dtype=np.int64)
         self.quat_idx = np.asarray(layout.quat_blocks, dtype=np.int64).reshape(-1, 4)
         if self.quat_idx.shape[0] == 0 or not np.array_equal(self.quat_idx[0], [3, 4, 5, 6]):
@@ -240,6 +267,8 @@ class ImitationEnv:
         self._site_ids = np.asarray(sim_ids)
         self._site_root = np.asarray(mj.body_rootid[mj.site_bodyid[self._site_ids]])
         self._site_body = np.asarray(mj.site_bodyid[self._site_ids])
+        # cvel of the sites' bodies from cdof and qvel (MJX has com_vel for the JAX implementation only)
+        self._site_cvel_map = physics.ancestor_dof_matrix(mj, self._site_body)
         self.action_size = int(mj.nu)
         self.params = self.make_params(references, priors)
         self.observation_size = int(2 * (mj.nq - 2) + 2 * mj.nv + 2)
@@ -334,13 +363,19 @@ class ImitationEnv:
         """MimicReward's view of an MJX state (needs kinematics + com_pos + com_vel done)."""
         sx = data.site_xpos[self._site_ids]
         sm = data.site_xmat[self._site_ids].reshape(-1, 3, 3)
-        cv = site_velocity(sx, data.cvel[self._site_body], data.subtree_com[self._site_root])
+        if self.backend == "warp":
+            cvel = jnp.asarray(self._site_cvel_map) @ (data.cdof * data.qvel[:, None])
+        else:
+            cvel = data.cvel[self._site_body]
+        cv = site_velocity(sx, cvel, data.subtree_com[self._site_root])
         return MimicState(data.qpos, data.qvel, sx, sm, cv)
 
     def refresh(self, data: mjx.Data) -> mjx.Data:
         """Positions-and-velocities kinematics of ``data.qpos, data.qvel`` (what ``mj_step`` leaves stale)."""
         data = mjx.kinematics(self.model, data)
         data = mjx.com_pos(self.model, data)
+        if self.backend == "warp":
+            return data  # body velocities are summed where they are read (sim_state)
         return mjx.com_vel(self.model, data)
 
     # ------------------------------------------------------------------------------------ API
@@ -418,6 +453,7 @@ class ImitationEnv:
         truncated = (step1 >= cfg.episode_steps) | (t1 >= L - 1)
         done = terminated | truncated
 
+        overflow = physics.warp_overflow(data) if self.backend == "warp" else jnp.bool_(False)
         ep_mimic = info["ep_mimic"] + r_mimic
         ep_sdo = info["ep_sdo"] + bonus
         ep_len = info["ep_length"] + 1
@@ -426,6 +462,7 @@ class ImitationEnv:
             mimic=r_mimic, sdo_bonus=bonus, c=c.astype(f), a=agree.astype(f), nan=(~finite).astype(f),
             terminated=terminated.astype(f), truncated=(truncated & ~terminated).astype(f),
             ep_mimic_return=ep_mimic, ep_sdo_return=ep_sdo, ep_length=ep_len.astype(f),
+            overflow=overflow.astype(f),
         )
         rng, k_reset = jax.random.split(info["rng"])
         cont_info = dict(traj=traj, t=t1, step=step1, rng=rng, ep_mimic=ep_mimic, ep_sdo=ep_sdo,

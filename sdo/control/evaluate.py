@@ -41,7 +41,7 @@ def make_evaluator(env: ImitationEnv, n_envs: int, steps: int, activation: str =
         state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_reset, n_envs), p)
 
         def body(carry, _):
-            state, fin_ret, fin_len, fin_n, k = carry
+            state, fin_ret, fin_len, fin_n, ovf, k = carry
             obs = normalize_obs(stats, state.obs) if normalize else state.obs
             action = actor_mean(cfg, actor, obs)
             if not deterministic:
@@ -51,16 +51,17 @@ def make_evaluator(env: ImitationEnv, n_envs: int, steps: int, activation: str =
             d = nxt.done
             fin_ret = fin_ret + d * nxt.metrics["ep_mimic_return"]
             fin_len = fin_len + d * nxt.metrics["ep_length"]
-            return (nxt, fin_ret, fin_len, fin_n + d, k), None
+            return (nxt, fin_ret, fin_len, fin_n + d, ovf + jnp.sum(nxt.metrics["overflow"]), k), None
 
         z = jnp.zeros((n_envs,), jnp.float32)
-        (state, fin_ret, fin_len, fin_n, _), _ = jax.lax.scan(body, (state, z, z, z, k_act), None, length=steps)
+        (state, fin_ret, fin_len, fin_n, ovf, _), _ = jax.lax.scan(
+            body, (state, z, z, z, jnp.float32(0.0), k_act), None, length=steps)
         open_ = fin_n == 0  # envs that finished nothing contribute their running episode
         ret = jnp.sum(fin_ret) + jnp.sum(jnp.where(open_, state.info["ep_mimic"], 0.0))
         length = jnp.sum(fin_len) + jnp.sum(jnp.where(open_, state.info["ep_length"].astype(jnp.float32), 0.0))
         n = jnp.sum(fin_n) + jnp.sum(open_.astype(jnp.float32))
         return dict(eval_return=ret / n, eval_episode_length=length / n, eval_episodes=n,
-                    eval_finished=jnp.sum(fin_n))
+                    eval_finished=jnp.sum(fin_n), eval_overflow_steps=ovf)
 
     return jax.jit(run)
 
@@ -71,7 +72,8 @@ def evaluate(policy_params: Any, obs_stats: RunningStats, env: ImitationEnv, n_e
     """Sec. 4.4 evaluation of actor ``policy_params`` with frozen ``obs_stats``; see the module doc.
 
     ``eval_cfg`` (if given) overrides ``n_envs``/``steps``; its ``beta_eval`` must be 0. Returns
-    ``dict(eval_return, eval_episode_length, eval_episodes, eval_finished)`` as Python floats.
+    ``dict(eval_return, eval_episode_length, eval_episodes, eval_finished, eval_overflow_steps)`` as
+    Python floats (``eval_overflow_steps``: env steps whose Warp buffers had overflowed; 0 on JAX).
     """
     deterministic = True
     if eval_cfg is not None:

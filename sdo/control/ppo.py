@@ -40,7 +40,7 @@ from sdo.control.env import EnvParams, ImitationEnv, SDOParams
 
 __all__ = [
     "RunningStats", "RunnerState", "make_train", "train_many", "TrainResult", "serialize_runner",
-    "restore_runner", "serialize_policy", "load_policy", "policy_from_runner", "actor_mean", "normalize_obs", "NAN_FAILURE_FRACTION",
+    "restore_runner", "restore_runners", "serialize_policy", "load_policy", "policy_from_runner", "actor_mean", "normalize_obs", "NAN_FAILURE_FRACTION",
 ]
 
 NAN_FAILURE_FRACTION = 0.5  # a run fails when more than this fraction of its episodes ended in NaN physics
@@ -126,7 +126,7 @@ class _Transition(NamedTuple):
 
 
 _EP_KEYS = ("ep_mimic_return", "ep_sdo_return", "ep_length")
-_STEP_KEYS = ("mimic", "sdo_bonus", "c", "a", "nan")
+_STEP_KEYS = ("mimic", "sdo_bonus", "c", "a", "nan", "overflow")
 
 
 @dataclass
@@ -136,7 +136,8 @@ class Trainer:
     _chunks: dict = field(default_factory=dict)
 
     # ------------------------------------------------------------------ init
-    def init(self, rng, env_params: EnvParams | None = None) -> RunnerState:
+    def init(self, rng, env_params: EnvParams | None = None, *, with_env: bool = True) -> RunnerState:
+        """A fresh runner; ``with_env=False`` leaves ``env_state`` None (see :meth:`compiled_init`)."""
         cfg, env = self.cfg, self.env
         p = env.params if env_params is None else env_params
         rng, k_a, k_c, k_env = jax.random.split(rng, 4)
@@ -146,9 +147,12 @@ class Trainer:
             "critic": _init_mlp(k_c, [obs_dim, *cfg.hidden, 1], 1.0),
         }
         opt_state = self.optimizer.init(params)
-        env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, cfg.num_envs), p)
+        env_state = self._reset_envs(k_env, p) if with_env else None
         return RunnerState(params, opt_state, _stats_init((obs_dim,)), _stats_init(()),
                            jnp.zeros((cfg.num_envs,), jnp.float32), env_state, rng, jnp.int32(0))
+
+    def _reset_envs(self, k_env, p):
+        return jax.vmap(self.env.reset, in_axes=(0, None))(jax.random.split(k_env, self.cfg.num_envs), p)
 
     @property
     def optimizer(self):
@@ -265,6 +269,8 @@ class Trainer:
             "train/c": jnp.mean(traj.info["c"]),
             "train/a": jnp.mean(traj.info["a"]),
             "train/nan_count": jnp.sum(traj.info["nan"]),
+            # env steps whose Warp contact/constraint buffers had overflowed (always 0 on the JAX backend)
+            "train/overflow_count": jnp.sum(traj.info["overflow"]),
             "train/loss": losses[0], "train/policy_loss": losses[1], "train/value_loss": losses[2],
             "train/approx_kl": losses[3], "train/clip_frac": losses[4],
         }
@@ -301,6 +307,14 @@ class Trainer:
             # XLA's CPU thread pool on 2 cores (jax 0.10.2); mapping runs one init per run, the same
             # numbers as an unbatched init
             f = (lambda rngs, p: jax.lax.map(lambda k: self.init(k, p), rngs)) if batched else self.init
+            if batched and getattr(self.env, "backend", "jax") == "warp":
+                # Warp's mjx.Data keeps fields shared by all worlds (contact buffers, counters) out of
+                # the vmapped axes; lax.map would stack them per run. The networks are still mapped
+                # (same numbers as above), the envs of all runs are reset in one nested vmap.
+                def f(rngs, p):
+                    base = jax.lax.map(lambda k: self.init(k, p, with_env=False), rngs)
+                    k_env = jax.vmap(lambda k: jax.random.split(k, 4)[3])(rngs)
+                    return base._replace(env_state=jax.vmap(self._reset_envs, in_axes=(0, None))(k_env, p))
             self._chunks[key] = jax.jit(f)
         return self._chunks[key]
 
@@ -328,18 +342,51 @@ def _derived(path) -> bool:
     return i + 1 < len(names) and names[i + 1] not in _DATA_KEEP
 
 
-def serialize_runner(runner: RunnerState) -> bytes:
+def serialize_runner(runner: RunnerState, index: int | None = None) -> bytes:
     """The runner pytree (params, optimiser, normalisers, env states, rng, update) as bytes, without
-    the env states' derived physics fields (see ``_DATA_KEEP``)."""
+    the env states' derived physics fields (see ``_DATA_KEEP``); ``index`` picks run ``index`` of a
+    batched runner (only the kept leaves are sliced: on Warp some derived leaves have no run axis)."""
     flat = jax.tree_util.tree_flatten_with_path(runner)[0]
+    pick = (lambda x: x) if index is None else (lambda x: x[index])
     return serialization.msgpack_serialize(
-        {str(i): np.asarray(x) for i, (path, x) in enumerate(flat) if not _derived(path)})
+        {str(i): np.asarray(pick(x)) for i, (path, x) in enumerate(flat) if not _derived(path)})
+
+
+def restore_runners(fresh: RunnerState, blobs: Sequence[bytes]) -> RunnerState:
+    """A batched runner from one :func:`serialize_runner` blob per run: the kept leaves are stacked
+    from the blobs, the derived physics fields are taken from ``fresh`` (a batched init of the same
+    runs). This is how a Warp group resumes: Warp's derived fields include bookkeeping (awake counts)
+    that must not be zero, and fields shared by all worlds that have no run axis. Raises ValueError
+    on a structure, shape or dtype mismatch."""
+    flat, treedef = jax.tree_util.tree_flatten_with_path(fresh)
+    expect = sum(not _derived(path) for path, _ in flat)
+    ds = [serialization.msgpack_restore(b) for b in blobs]
+    for k, d in enumerate(ds):
+        if len(d) != expect:
+            raise ValueError(f"restore_runners: checkpoint {k} has {len(d)} leaves, expected {expect}")
+    out = []
+    for i, (path, t) in enumerate(flat):
+        if _derived(path):
+            out.append(t)
+            continue
+        xs = []
+        for k, d in enumerate(ds):
+            if str(i) not in d:
+                raise ValueError(f"restore_runners: checkpoint {k}: leaf {i} ({jax.tree_util.keystr(path)}) missing")
+            xs.append(np.asarray(d[str(i)]))
+        x = np.stack(xs)
+        if x.shape != tuple(t.shape) or x.dtype != np.dtype(t.dtype):
+            raise ValueError(f"restore_runners: leaf {i} ({jax.tree_util.keystr(path)}) is {x.shape}/{x.dtype}, "
+                             f"expected {tuple(t.shape)}/{np.dtype(t.dtype)}")
+        out.append(jnp.asarray(x))
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def restore_runner(template: Any, data: bytes) -> RunnerState:
     """Inverse of :func:`serialize_runner`; ``template`` is any pytree of the same structure (e.g.
     ``jax.eval_shape`` of the init). Derived physics fields come back as zeros (recomputed by the next
-    step). Raises ValueError on a structure, shape or dtype mismatch."""
+    step; for a Warp group use :func:`restore_runners`). Raises ValueError on a structure, shape or
+    dtype mismatch."""
     flat, treedef = jax.tree_util.tree_flatten_with_path(template)
     d = serialization.msgpack_restore(data)
     expect = sum(not _derived(path) for path, _ in flat)
@@ -473,6 +520,11 @@ def train_many(cfg: PPOConfig, env: ImitationEnv, rngs: jax.Array, sdo: SDOParam
             nan_eps[i] += float(np.sum(m["train/nan_count"][i]))  # a NaN step always ends its episode
             if failures[i] is None and not finite[i]:
                 failures[i] = f"non-finite policy/critic parameters by update {done_updates + n}"
+            if failures[i] is None and float(np.sum(m["train/overflow_count"][i])) > 0:
+                b = env.buffers or {}
+                failures[i] = (f"Warp contact/constraint buffers overflowed by update {done_updates + n} "
+                               f"(naconmax={b.get('naconmax')}, njmax={b.get('njmax')}; "
+                               f"sdo/control/physics.py warp_buffer_sizes)")
         done_updates += n
         if checkpoint_fn is not None:
             checkpoint_fn(done_updates, runner)
