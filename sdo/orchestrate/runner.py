@@ -46,6 +46,23 @@ def _check_registry(plan: Plan, modules: list[str]) -> None:
             get_stage(sp.kind, modules)
 
 
+def _check_backends(plan: Plan, spec_path, ray_address: str | None) -> None:
+    """Refuse, before anything runs, a stage with work left whose ``env.backend`` cannot run here
+    (Warp without warp-lang or a CUDA GPU). On a Ray cluster the workers decide (they may have GPUs)."""
+    if ray_address:
+        return
+    from sdo.control.physics import backend_problem  # noqa: PLC0415 (imports JAX only when a stage asks for Warp)
+
+    for sp in plan.stages.values():
+        env = getattr(sp.spec.model, "env", None)
+        backend = getattr(env, "backend", None)
+        if backend in (None, "jax") or all(r.status in ("done", "frozen") for r in sp.runs):
+            continue
+        problem = backend_problem(backend)
+        if problem:
+            raise SpecError(spec_path, f"{sp.name}.env.backend", problem)
+
+
 def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str, ...] = (), store: str | os.PathLike = "runs",
               executor: str = "auto", ray_address: str | None = None, ray_init: dict | None = None,
               tracking_uri: str | None = "sqlite:///mlflow.db", only: str | None = None,
@@ -68,6 +85,7 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     plan = make_plan(study, st, only=only)
     modules = stage_modules(stages_modules)
     _check_registry(plan, modules)
+    _check_backends(plan, spec_path, ray_address)
     if executor == "auto":
         executor = "ray" if (ray_address or ray_available()) else "inprocess"
     if executor == "ray":
