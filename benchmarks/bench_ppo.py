@@ -3,11 +3,16 @@
     python benchmarks/bench_ppo.py                       # the paper's per-run config: 2048 envs x 200 steps
     python benchmarks/bench_ppo.py --n-runs 10 --updates 3 --dataset data/dataset.npz
     python benchmarks/bench_ppo.py --tiny                # CPU smoke test (tiny sizes, not a measurement)
+    python benchmarks/bench_ppo.py --backend warp --n-runs 10 --dataset data/dataset.npz   # MuJoCo Warp (GPU)
 
 Writes ``reports/bench/ppo_throughput.json`` (atomically) with ``baseline_sps``, ``sdo_sps`` (aggregate
 env steps/s over the N runs, execution only, compile excluded), ``peer_sps`` (Brax PPO on Brax's MJX
 ``humanoid`` at 2048 envs, measured in the same call; ``null`` with ``peer_reason`` when brax is not
-installed or fails), ``device``, ``n_runs`` and ``settings``.
+installed or fails; Brax's own ``training/sps``, which excludes its evaluation rollouts, when it reports
+one), ``backend`` (``EnvConfig.backend``), ``physics_sps`` (the physics alone in the same process:
+``substeps`` x ``mjx.step`` + the kinematics refresh on ``n_runs x num_envs`` worlds, random torques,
+one flat vmap), ``ppo_share_of_physics`` (``baseline_sps / physics_sps``), ``device``, ``n_runs`` and
+``settings``.
 
 The model is the corpus humanoid: from ``--dataset`` (an exported ``MotionDataset`` file; its formal
 reference is tracked) or else built with ``sdo.data.humanoid.build_humanoid_xml`` (needs pybullet's
@@ -111,9 +116,10 @@ def build_setup(args):
         cfg = EnvConfig(episode_steps=args.episode_steps)
         source = "build_humanoid_xml + synthetic reference"
     cfg = cfg.model_copy(update=dict(solver_iterations=args.solver_iterations, ls_iterations=args.ls_iterations,
-                                     solver=args.solver))
+                                     solver=args.solver, backend=None if args.backend == "jax" else args.backend))
     prior = synthetic_prior(ref, layout.nq, layout.nv)
-    env = ImitationEnv(cfg, xml, layout, [ref], [prior])
+    env = ImitationEnv(cfg, xml, layout, [ref], [prior], worlds=args.n_runs * args.num_envs,
+                       graph_mode=args.graph_mode)
     return env, cfg, source
 
 
@@ -156,7 +162,41 @@ def measure_ours(args) -> dict:
                     solver=env_cfg.solver or "model's (Newton)",
                     model=source, nq=env.layout.nq, nv=env.layout.nv, nu=env.action_size,
                     ncon_pairs=int(env.mj_model.npair), ngeom=int(env.mj_model.ngeom))
-    return dict(out=out, settings=settings)
+    return dict(out=out, settings=settings, env=env, buffers=env.buffers)
+
+
+def measure_physics(env, worlds: int, k: int = 20, repeats: int = 3) -> dict:
+    """The physics alone, as the env runs it: ``substeps`` x ``mjx.step`` (and, like the env step, the
+    kinematics refresh) on ``worlds`` reference starts with random torques in [-1, 1], ``k`` control
+    steps in a ``lax.scan``, one flat ``vmap``; control steps/s, compile excluded (best of ``repeats``)."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
+    acts = jax.random.uniform(jax.random.PRNGKey(1), (k, worlds, env.action_size), minval=-1.0, maxval=1.0)
+
+    def one(d, a):
+        d = d.replace(ctrl=a)
+        for _ in range(env.cfg.substeps):
+            d = mjx.step(env.model, d)
+        return env.refresh(d)
+
+    def run(d, acts):
+        def body(d, a):
+            d = jax.vmap(one)(d, a)
+            return d, d.qpos[:, 2].sum()
+        return jax.lax.scan(body, d, acts)
+
+    t0 = time.perf_counter()
+    f = jax.jit(run).lower(st.data, acts).compile()
+    compile_s = time.perf_counter() - t0
+    best = 0.0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(st.data, acts))
+        best = max(best, worlds * k / (time.perf_counter() - t0))
+    return dict(physics_sps=best, physics_worlds=worlds, physics_k=k, physics_compile_s=compile_s)
 
 
 def measure_peer(args) -> tuple[float | None, str | None, dict]:
@@ -175,23 +215,33 @@ def measure_peer(args) -> tuple[float | None, str | None, dict]:
         return None, f"brax unavailable: {type(e).__name__}: {e}", {}
     try:
         env = envs.get_environment("humanoid", backend="mjx")
-        times, steps = [], []
+        times, steps, brax_sps = [], [], []
 
         def progress(num_steps, metrics):
             times.append(time.perf_counter())
             steps.append(num_steps)
+            if "training/sps" in metrics:
+                brax_sps.append(float(metrics["training/sps"]))
 
-        kw = dict(num_timesteps=args.peer_steps, num_evals=4, reward_scaling=0.1, episode_length=1000,
-                  normalize_observations=True, action_repeat=1, unroll_length=20, num_minibatches=32,
-                  num_updates_per_batch=4, discounting=0.97, learning_rate=3e-4, entropy_cost=1e-3,
+        # Brax's own humanoid PPO settings (its training examples): unroll 10, 32 minibatches x 8
+        # updates, 2048 envs, batch 1024
+        kw = dict(num_timesteps=args.peer_steps, num_evals=args.peer_evals, reward_scaling=0.1, episode_length=1000,
+                  normalize_observations=True, action_repeat=1, unroll_length=10, num_minibatches=32,
+                  num_updates_per_batch=8, discounting=0.97, learning_rate=3e-4, entropy_cost=1e-3,
                   num_envs=args.peer_envs, batch_size=args.peer_batch, seed=0)
         t0 = time.perf_counter()
         brax_ppo.train(environment=env, progress_fn=progress, **kw)
         total = time.perf_counter() - t0
         if len(times) < 3:
             return None, f"peer ran but reported {len(times)} progress points", dict(wall_s=total)
-        sps = (steps[-1] - steps[1]) / (times[-1] - times[1])  # after the first (compiling) interval
-        return float(sps), None, dict(wall_s=total, settings=kw, first_interval_s=times[1] - times[0])
+        wall_sps = (steps[-1] - steps[1]) / (times[-1] - times[1])  # after the first (compiling) interval
+        info = dict(wall_s=total, settings=kw, first_interval_s=times[1] - times[0], steps=steps,
+                    training_sps_reports=brax_sps, wall_sps_incl_eval=float(wall_sps))
+        if brax_sps:
+            # Brax's `training/sps`: its training steps over its training time (its evaluation rollouts
+            # excluded); the last report, after compilation
+            return float(brax_sps[-1]), None, dict(info, measure="brax training/sps (last report)")
+        return float(wall_sps), None, dict(info, measure="wall clock between progress reports (eval included)")
     except Exception as e:
         return None, f"brax peer failed: {type(e).__name__}: {str(e)[:300]}", {}
 
@@ -209,10 +259,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--solver-iterations", type=int, default=4)
     ap.add_argument("--ls-iterations", type=int, default=4)
     ap.add_argument("--solver", choices=["Newton", "CG"], default=None, help="EnvConfig.solver (default: the model's)")
+    ap.add_argument("--backend", choices=["jax", "warp"], default="jax", help="EnvConfig.backend")
+    ap.add_argument("--graph-mode", default=None, help="Warp's CUDA graph mode (WARP, WARP_STAGED, WARP_STAGED_EX, NONE)")
+    ap.add_argument("--no-physics", action="store_true", help="skip the physics-alone measurement")
+    ap.add_argument("--peer-evals", type=int, default=5)
     ap.add_argument("--dataset", type=str, default=None)
     ap.add_argument("--tiny", action="store_true", help="CPU smoke test on the tests' tiny model")
     ap.add_argument("--no-peer", action="store_true")
-    ap.add_argument("--peer-steps", type=int, default=5_000_000)
+    ap.add_argument("--physics-k", type=int, default=20, help="control steps timed in the physics-alone scan")
+    ap.add_argument("--peer-steps", type=int, default=10_000_000)
     ap.add_argument("--peer-envs", type=int, default=2048, help="the peer's envs (2048 as in Brax's humanoid config)")
     ap.add_argument("--peer-batch", type=int, default=1024, help="the peer's minibatch size")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "ppo_throughput.json")
@@ -233,19 +288,27 @@ def main(argv=None) -> dict:
         sdo_overhead=(b["sps"] / s["sps"] - 1.0) if s["sps"] else None,
         peer_sps=None, peer_reason="not measured yet (the peer runs after ours)", peer={},
         device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", n_runs=args.n_runs,
-        settings=dict(ours["settings"], tiny=args.tiny), details=ours["out"],
+        backend=args.backend, physics_sps=None, ppo_share_of_physics=None,
+        settings=dict(ours["settings"], tiny=args.tiny, backend=args.backend, graph_mode=args.graph_mode,
+                      warp_buffers=ours.get("buffers")), details=ours["out"],
         versions=dict(jax=jax.__version__, python=platform.python_version()),
         measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
     _atomic_write_json(args.out, result)  # ours first: a call that ends during the peer keeps it
-    print(json.dumps({k: result[k] for k in ("baseline_sps", "sdo_sps", "device", "n_runs")}), flush=True)
+    print(json.dumps({k: result[k] for k in ("backend", "baseline_sps", "sdo_sps", "device", "n_runs")}), flush=True)
+    if not args.no_physics:
+        phys = measure_physics(ours["env"], args.n_runs * args.num_envs, k=args.physics_k)
+        result.update(phys, ppo_share_of_physics=b["sps"] / phys["physics_sps"])
+        _atomic_write_json(args.out, result)
+        print(json.dumps({k: result[k] for k in ("backend", "physics_sps", "ppo_share_of_physics")}), flush=True)
     if args.no_peer:
         peer, reason, peer_info = None, "skipped (--no-peer)", {}
     else:
         peer, reason, peer_info = measure_peer(args)
     result.update(peer_sps=peer, peer_reason=reason, peer=peer_info)
     _atomic_write_json(args.out, result)
-    print(json.dumps({k: result[k] for k in ("baseline_sps", "sdo_sps", "peer_sps", "device", "n_runs")}, indent=1))
+    print(json.dumps({k: result[k] for k in ("backend", "baseline_sps", "sdo_sps", "physics_sps", "peer_sps",
+                                             "device", "n_runs")}, indent=1))
     return result
 
 

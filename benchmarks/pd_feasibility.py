@@ -37,6 +37,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--solver-iterations", type=int, default=4)
     ap.add_argument("--ls-iterations", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", choices=["jax", "warp"], default="jax", help="EnvConfig.backend")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -55,8 +56,10 @@ def main(argv=None) -> dict:
         print(f"error: --reference: {name!r} is not in {args.dataset}", file=sys.stderr)
         return {}
     ref = reference_from_trajectory(ds.trajectories[name])
-    cfg = EnvConfig(solver_iterations=args.solver_iterations, ls_iterations=args.ls_iterations)
-    env = ImitationEnv(cfg, ds.model_xml, ds.layout, [ref], [synthetic_prior(ref, ds.layout.nq, ds.layout.nv)])
+    cfg = EnvConfig(solver_iterations=args.solver_iterations, ls_iterations=args.ls_iterations,
+                    backend=None if args.backend == "jax" else args.backend)
+    env = ImitationEnv(cfg, ds.model_xml, ds.layout, [ref], [synthetic_prior(ref, ds.layout.nq, ds.layout.nv)],
+                       worlds=max(args.envs, ref.qpos.shape[0]))
     p = env.params
     sdo = SDOParams.baseline()
     gains = [tuple(float(x) for x in g.split(":")) for g in args.gains.split(",")]
@@ -103,14 +106,32 @@ def main(argv=None) -> dict:
         print(f"kp={kp:5.1f} kd={kd:4.2f}  length mean {row['mean_length']:6.1f} (median {row['median_length']:.0f}, "
               f"{100 * row['survived_all_steps']:.0f}% reach {args.steps})  return {row['mean_return']:7.2f}  "
               f"per step {row['mean_reward_per_step']:.3f}", flush=True)
+    # MimicReward of the reference itself, replayed kinematically (state = reference frame, the
+    # backend's kinematics refresh, no physics): the reward pipeline's ceiling on this backend
+    from sdo.control.mimic import mimic_reward  # noqa: PLC0415
+
+    @jax.jit
+    def replay(q, v):
+        def one(qi, vi, t):
+            d = env.refresh(env._data0.replace(qpos=qi, qvel=vi))
+            r, _ = mimic_reward(cfg.mimic, env.sim_state(d), env._ref_state(p, jnp.int32(0), t), env.pos_idx,
+                                env.quat_idx, jnp.zeros(env.action_size))
+            return r
+        return jax.vmap(one)(q, v, jnp.arange(q.shape[0]))
+
+    L = int(p.ref_len[0])
+    rr = np.asarray(replay(p.ref_qpos[0, :L], p.ref_qvel[0, :L]))
+    replay_row = dict(frames=L, mean_reward=float(rr.mean()), min_reward=float(rr.min()))
+    print(f"reference replayed kinematically: MimicReward per step mean {rr.mean():.4f}, min {rr.min():.4f}")
     dev = jax.devices()[0]
-    out = dict(reference=name, dataset=str(args.dataset), envs=args.envs, steps=args.steps, seed=args.seed,
+    out = dict(reference=name, backend=args.backend, replay_mimic=replay_row, dataset=str(args.dataset), envs=args.envs, steps=args.steps, seed=args.seed,
                solver_iterations=args.solver_iterations, ls_iterations=args.ls_iterations,
                episode_steps=cfg.episode_steps, height_tolerance=cfg.height_tolerance,
                orientation_tolerance=cfg.orientation_tolerance, compile_s=compile_s,
                device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", results=rows,
                measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    path = args.out or ROOT / "reports" / "bench" / f"pd_feasibility_{dev.platform}.json"
+    suffix = dev.platform if args.backend == "jax" else f"{dev.platform}_{args.backend}"
+    path = args.out or ROOT / "reports" / "bench" / f"pd_feasibility_{suffix}.json"
     _atomic_write_json(path, out)
     print(f"wrote {path}")
     return out

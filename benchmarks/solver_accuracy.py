@@ -6,8 +6,8 @@
 From the same ``--envs`` reference states (random reference-state initialisation, seed 0) and the same
 random torque sequence (N(0, 0.3^2), clipped), the env is stepped ``--steps`` control steps (x 5
 physics substeps) under each solver setting, and its joint positions are compared with a converged
-solve (Newton, 50 iterations, 50 line-search steps); Newton settings and, since session 6, CG (the
-other solver MJX has, cheaper per iteration): RMS hinge-angle difference (rad) and root
+solve (JAX backend, Newton, 50 iterations, 50 line-search steps); Newton settings, CG (the other
+solver MJX has, cheaper per iteration) and, with ``--backends jax,warp`` on a GPU, MuJoCo Warp's Newton: RMS hinge-angle difference (rad) and root
 position difference (m) after 1, 5, 10, 20 and ``--steps`` control steps, the fraction of envs whose state
 went non-finite, and the env's own termination rate. Episode resets are switched off (the
 comparison follows one trajectory per env). Divergence of a falling body grows with time whatever the
@@ -27,16 +27,21 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-# (solver, iterations, line-search iterations); the key of a Newton setting is i{I}l{L}, of CG cg_i{I}l{L}
-SETTINGS = [("Newton", 50, 50), ("Newton", 4, 4), ("Newton", 2, 2), ("Newton", 1, 2), ("Newton", 1, 4),
-            ("CG", 2, 2), ("CG", 4, 4)]
+# (backend, solver, iterations, line-search iterations); the key of a JAX Newton setting is i{I}l{L},
+# of JAX CG cg_i{I}l{L}, of a Warp setting warp_i{I}l{L} (warp_cg_... for CG). The reference is always
+# JAX Newton 50 / 50.
+SETTINGS = [("jax", "Newton", 50, 50), ("jax", "Newton", 4, 4), ("jax", "Newton", 2, 2), ("jax", "Newton", 1, 2),
+            ("jax", "Newton", 1, 4), ("jax", "CG", 2, 2), ("jax", "CG", 4, 4),
+            ("warp", "Newton", 50, 50), ("warp", "Newton", 4, 4), ("warp", "Newton", 2, 2)]
 
 
-def _key(solver: str, i: int, ls: int) -> str:
-    return f"i{i}l{ls}" if solver == "Newton" else f"{solver.lower()}_i{i}l{ls}"
+def _key(backend: str, solver: str, i: int, ls: int) -> str:
+    k = f"i{i}l{ls}" if solver == "Newton" else f"{solver.lower()}_i{i}l{ls}"
+    return k if backend == "jax" else f"{backend}_{k}"
 
 
-def rollout(dataset: str, solver: str, iters: int, ls: int, n_envs: int, steps: int, seed: int):
+def rollout(dataset: str, solver: str, iters: int, ls: int, n_envs: int, steps: int, seed: int,
+            backend: str = "jax"):
     import jax
     import jax.numpy as jnp
 
@@ -47,8 +52,9 @@ def rollout(dataset: str, solver: str, iters: int, ls: int, n_envs: int, steps: 
     ds = MotionDataset.load(dataset)
     name = (ds.roles.get("formal") or tuple(ds.trajectories))[0]
     ref = reference_from_trajectory(ds.trajectories[name])
-    env = ImitationEnv(EnvConfig(solver_iterations=iters, ls_iterations=ls, episode_steps=10**6, solver=solver),
-                       ds.model_xml, ds.layout, [ref])
+    env = ImitationEnv(EnvConfig(solver_iterations=iters, ls_iterations=ls, episode_steps=10**6, solver=solver,
+                                 backend=None if backend == "jax" else backend),
+                       ds.model_xml, ds.layout, [ref], worlds=n_envs)
     states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), n_envs))
     acts = jnp.clip(0.3 * jax.random.normal(jax.random.PRNGKey(seed + 1), (steps, n_envs, env.action_size)), -1, 1)
     sdo = SDOParams.from_config(SDOConfig())
@@ -71,11 +77,19 @@ def main(argv=None):
     ap.add_argument("--envs", type=int, default=64)
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backends", default="jax", help="comma-separated: jax, warp (Warp needs a CUDA GPU)")
+    ap.add_argument("--only", nargs="*", default=None, help="setting keys to run (the reference i50l50 always runs)")
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "solver_accuracy_cpu.json")
     args = ap.parse_args(argv)
     import jax
 
-    runs = {_key(sv, i, l): rollout(args.dataset, sv, i, l, args.envs, args.steps, args.seed) for sv, i, l in SETTINGS}
+    backends = set(args.backends.split(","))
+    chosen = [(b, sv, i, l) for b, sv, i, l in SETTINGS if b in backends
+              and (args.only is None or _key(b, sv, i, l) in args.only or _key(b, sv, i, l) == "i50l50")]
+    runs = {}
+    for b, sv, i, l in chosen:
+        runs[_key(b, sv, i, l)] = rollout(args.dataset, sv, i, l, args.envs, args.steps, args.seed, backend=b)
+        print(f"ran {_key(b, sv, i, l)}", flush=True)
     ref_q, ref_alive = runs["i50l50"][0], runs["i50l50"][1]
     out = dict(dataset=args.dataset, envs=args.envs, steps=args.steps, seed=args.seed, reference="i50l50",
                device=str(jax.devices()[0]), jax=jax.__version__, python=platform.python_version(), settings={})
