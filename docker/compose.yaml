@@ -29,7 +29,9 @@ services:
                --backend-store-uri postgresql://mlflow:mlflow@postgres:5432/mlflow
                --artifacts-destination /mlartifacts --serve-artifacts
                --allowed-hosts 'mlflow:5000,localhost:5000,127.0.0.1:5000'"
-    ports: ["5000:5000"]
+    # loopback only: the server has no authentication. To reach it from other hosts, put an
+    # authenticating reverse proxy in front (or MLflow's `--app-name basic-auth`) before changing this.
+    ports: ["127.0.0.1:5000:5000"]
     volumes: [mlartifacts:/mlartifacts]
 
   ray-head:

@@ -3,14 +3,17 @@
     sdo-run SPEC [--dry-run] [--json] [--store DIR] [--executor inprocess|ray] [--ray-address ADDR]
                  [--tracking-uri URI] [--no-mlflow] [--set k=v ...] [--only STAGE]
                  [--stages-module MOD ...] [--retry-failed] [--report-dir DIR] [--no-report]
-    sdo-run sync SPEC [--store DIR] [--tracking-uri URI] [--set k=v ...]
+                 [--wait] [--no-redo] [--reuse-lock]
+    sdo-run sync SPEC [--store DIR] [--tracking-uri URI] [--set k=v ...] [--wait]
     sdo-run status SPEC [--store DIR] [--json] [--set k=v ...]
+    sdo-run verify SPEC [--store DIR] [--set k=v ...]
 
 When the runs are over (not on --dry-run, a refusal or Ctrl-C) the study report is built into
 reports/<study>/ (--report-dir DIR, --no-report); a report error is printed and does not change the exit code.
 
-Exit codes: 0 done, 1 some run failed, 2 refused input (one line on stderr, nothing written),
-130 interrupted (resumable: run the same command again).
+Exit codes: 0 done, 1 some run failed (verify: some check failed), 2 refused input or environment
+(one line on stderr, nothing written), 130 interrupted by Ctrl-C, 143 by SIGTERM (both resumable:
+run the same command again).
 """
 from __future__ import annotations
 
@@ -19,7 +22,9 @@ import json
 import os
 import sys
 
-from .runner import EXIT_USAGE, EngineError
+from .runner import EXIT_FAILED, EXIT_TERMINATED, EXIT_USAGE, EngineError
+
+COMMANDS = ("sync", "status", "verify")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -50,7 +55,14 @@ def _parser(cmd: str) -> argparse.ArgumentParser:
                        help="do not build the study report at the end (also: environment SDO_NO_REPORT=1)")
     if cmd in ("run", "sync"):
         p.add_argument("--tracking-uri", default="sqlite:///mlflow.db", help="MLflow tracking URI")
+    if cmd in ("run", "sync"):
+        p.add_argument("--wait", action="store_true",
+                       help="wait while another sdo-run uses the store (default: refuse at once)")
     if cmd == "run":
+        p.add_argument("--no-redo", action="store_true",
+                       help="refuse (naming the file) instead of redoing a run whose stored files fail their checks")
+        p.add_argument("--reuse-lock", action="store_true",
+                       help="keep a validation lock file chosen from other runs than the spec sweeps now")
         p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
         p.add_argument("--sync-every", type=float, default=10.0, metavar="S",
                        help="seconds between MLflow metric syncs of running runs (default 10)")
@@ -64,20 +76,35 @@ def _refuse(msg: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    cmd = argv[0] if argv and argv[0] in ("sync", "status") else "run"
+    cmd = argv[0] if argv and argv[0] in COMMANDS else "run"
     if cmd != "run":
         argv = argv[1:]
     args = _parser(cmd).parse_args(argv)
     from .executors import ExecutorError
     from .registry import RegistryError
     from .spec import SpecError
+    from .store import StoreError
 
+    terminated = []
+    if cmd != "run" or args.dry_run:  # SIGTERM outside a run: exit 143 in one line, no traceback
+        import signal
+
+        def on_term(signum, frame):
+            terminated.append(signum)
+            raise KeyboardInterrupt
+
+        signal.signal(signal.SIGTERM, on_term)
     try:
+        if cmd == "verify":
+            from .runner import verify_study
+
+            n = verify_study(args.spec, overrides=args.overrides, store=args.store, only=args.only)
+            return EXIT_FAILED if n else 0
         if cmd == "sync":
             from .runner import sync_study
 
             n = sync_study(args.spec, overrides=args.overrides, store=args.store, tracking_uri=args.tracking_uri,
-                           only=args.only)
+                           only=args.only, wait=args.wait)
             print(f"synced {n} runs into {args.tracking_uri}")
             return 0
         if cmd == "status" or args.dry_run:
@@ -90,6 +117,10 @@ def main(argv: list[str] | None = None) -> int:
             if args.only and args.only not in study.stages:
                 raise SpecError(args.spec, "--only", f"unknown stage '{args.only}'")
             plan = make_plan(study, RunStore(args.store), only=args.only)
+            if cmd == "run":  # a dry run refuses what the run would refuse
+                from .runner import check_plan
+
+                check_plan(plan, redo=not args.no_redo, reuse_lock=args.reuse_lock)
             if args.json:
                 json.dump(plan.to_json(), sys.stdout, indent=1)
                 sys.stdout.write("\n")
@@ -103,17 +134,24 @@ def main(argv: list[str] | None = None) -> int:
                         only=args.only, stages_modules=args.stages_module, retry_failed=args.retry_failed,
                         handle_sigint=True, sync_every=args.sync_every,
                         report=not (args.no_report or os.environ.get("SDO_NO_REPORT", "") not in ("", "0")),
-                        report_dir=args.report_dir)
+                        report_dir=args.report_dir, wait=args.wait, redo=not args.no_redo,
+                        reuse_lock=args.reuse_lock)
         return res.exit_code
-    except (SpecError, RegistryError, ExecutorError, EngineError) as e:
+    except (SpecError, RegistryError, ExecutorError, EngineError, StoreError) as e:
         return _refuse(str(e))
     except ValueError as e:  # e.g. a corrupt lock file
         return _refuse(f"{args.spec}: {e}")
     except BrokenPipeError:
         return 0
     except KeyboardInterrupt:
+        if terminated:
+            sys.stderr.write("terminated\n")
+            return EXIT_TERMINATED
         sys.stderr.write("interrupted\n")
         return 130
+    except OSError as e:  # disk full, read-only, permissions: one line with the path
+        where = e.filename or args.store
+        return _refuse(f"{where}: {e.strerror or type(e).__name__}" + (f" ({type(e).__name__})" if e.strerror else ""))
 
 
 def run_main() -> None:

@@ -1,8 +1,10 @@
 """Executors: run tasks (groups of runs of one stage) in this process or as Ray tasks.
 
 A task is executed by :func:`run_group`, a plain function that only needs the store directory:
-it opens each run (resuming from its last checkpoint, truncating metrics past it), calls the stage
-function, and records done / failed / partial in the store. The store is the source of truth, so
+it checks every upstream run it reads (artifacts against their sha256, JSON files against their
+records), opens each run (resuming from its newest readable checkpoint, truncating metrics past it;
+a corrupt or stale run directory is set aside first), calls the stage function, and records done /
+failed / partial in the store. The store is the source of truth, so
 a Ray task that is retried after its worker died simply resumes.
 """
 from __future__ import annotations
@@ -19,7 +21,7 @@ from typing import Any, Callable
 from .context import Interrupted, RunContext, RunFailed
 from .registry import get_stage
 from .spec import typed_run_config
-from .store import RunStore
+from .store import RunStore, StoreError, atomic_write_json
 
 
 class ExecutorError(Exception):
@@ -39,6 +41,7 @@ def _payload(run, study_name: str, store: RunStore) -> dict:
         "key": run.key, "stage": run.stage, "kind": run.kind, "condition": run.condition, "seed": run.seed,
         "params": run.params, "config": run.config, "identity": run.identity, "inputs": inputs,
         "round": run.round, "study": study_name, "resources": run.resources,
+        "deps": sorted(set(run.deps)), "redo": bool(getattr(run, "redo", False)),
     }
 
 
@@ -69,17 +72,31 @@ def run_group(store_root: str, runs: list[dict], modules: list[str], sys_path: l
     outcomes: dict[str, dict] = {}
     ctxs: list[RunContext] = []
     sf = get_stage(runs[0]["kind"], modules)
+    consumed: dict[str, str] = {}
+    for k in sorted({d for r in runs for d in r.get("deps", [])}):
+        up = store.run(k)
+        bad = up.problems(deep=True, cached=False)  # what this task reads is checked before use
+        if not bad and up.state(deep=False) != "done":
+            bad = [f"{up.path}: not finished"]
+        if bad:
+            why = f"input run {k} failed its check: {bad[0]}"
+            return [{"key": r["key"], "status": "waiting", "reason": why} for r in runs]
+        consumed[k] = up.results_hash()
     for r in runs:
         rd = store.run(r["key"])
-        if rd.state() == "done":
+        state = rd.state(deep=True)
+        if state == "corrupt" or (r.get("redo") and state == "done"):
+            rd.quarantine(store.root)  # set aside (kept in <store>/.quarantine/), redone from scratch
+        elif state == "done":
             outcomes[r["key"]] = {"key": r["key"], "status": "done", "reason": None}
             continue
         rd.init({**r["identity"], "stage": r["stage"], "study": r["study"], "round": r["round"],
                  "resources": r["resources"]})
-        step = rd.ckpt.latest_step()
+        atomic_write_json(rd.path / "inputs.json", {k: consumed[k] for k in r.get("deps", []) if k in consumed})
+        step, set_aside = rd.ckpt.usable_step()
         rd.truncate_metrics(step)
         (rd.path / "results.json").unlink(missing_ok=True)
-        rd.set_status("running", resumed_from=step)
+        rd.set_status("running", resumed_from=step, **({"checkpoints_set_aside": set_aside} if set_aside else {}))
         ctxs.append(RunContext(
             key=r["key"], stage=r["stage"], kind=r["kind"], condition=r["condition"], seed=r["seed"],
             params=r["params"], config=r["config"], cfg=typed_run_config(r["kind"], r["config"]),
@@ -109,14 +126,22 @@ def run_group(store_root: str, runs: list[dict], modules: list[str], sys_path: l
         for ctx in pending:
             rd = ctx._run
             if isinstance(exc, (Interrupted, KeyboardInterrupt)):
-                rd.set_status("partial", reason="interrupted")
                 outcomes[ctx.key] = {"key": ctx.key, "status": "partial", "reason": "interrupted"}
+                try:
+                    rd.set_status("partial", reason="interrupted")
+                except OSError as e2:  # e.g. disk full: the run stays 'running', which plans as partial/todo
+                    outcomes[ctx.key]["reason"] = f"interrupted; status not written ({e2})"
             else:
-                reason = exc.reason if isinstance(exc, RunFailed) else f"{type(exc).__name__}: {exc}"
-                if not isinstance(exc, RunFailed):
-                    (rd.path / "error.txt").write_text("".join(traceback.format_exception(exc)))
-                rd.set_status("failed", reason=reason)
+                reason = exc.reason if isinstance(exc, RunFailed) else " ".join(f"{type(exc).__name__}: {exc}".split())
                 outcomes[ctx.key] = {"key": ctx.key, "status": "failed", "reason": reason}
+                try:
+                    if not isinstance(exc, RunFailed):
+                        from .store import atomic_write_bytes
+
+                        atomic_write_bytes(rd.path / "error.txt", "".join(traceback.format_exception(exc)).encode())
+                    rd.set_status("failed", reason=reason)
+                except OSError as e2:  # disk full / read-only: the reason still reaches the driver
+                    outcomes[ctx.key]["reason"] = f"{reason}; status not written ({e2})"
 
     if ctxs and sf.grouped:
         try:

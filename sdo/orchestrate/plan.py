@@ -21,6 +21,16 @@ the previous round and is expanded only once that round is finished (until then 
 
 ``code_version`` = sha256 over the sorted relative paths and contents of every ``sdo/**/*.py``
 (no git needed; the GPU machine has no .git).
+
+Integrity. A run whose files fail the store's checks (``RunDir.problems``) is planned ``todo`` with
+the problem in its note (it is redone from scratch); a finished run that recorded the results hash of
+its upstream runs (``inputs.json``) is redone when an upstream run's results changed since (e.g. it
+was corrupt and has been redone with other numbers); the check is made once that run is done again.
+
+Lock freshness. Every run also gets a ``basis``: its identity without ``code_version``, with its
+upstream runs named by their bases. A lock file records the hash of the bases of the first round of
+runs it was chosen from; when the current spec would sweep other runs (grid, seeds, settings or an
+upstream changed) the stage's ``lock_stale`` says so and the driver refuses unless ``--reuse-lock``.
 """
 from __future__ import annotations
 
@@ -36,11 +46,13 @@ from pathlib import Path
 from typing import Any
 
 from .spec import SWEPT, StageSpec, Study, ValidationStage, canonical_json, sha256_json
-from .store import RunStore, read_json, sha256_file
+from .store import RunStore, StoreError, read_json, read_json_checked, sha256_file
 
 SDO_ROOT = Path(__file__).resolve().parents[1]
 
 RUNNABLE = ("todo", "partial")
+CORRUPT_NOTE = "corrupt: "
+STALE_NOTE = "inputs changed: "
 FINISHED = ("done", "failed")
 
 
@@ -111,6 +123,12 @@ class PlannedRun:
     deps: list[str] = field(default_factory=list)  # upstream run keys
     inputs: dict = field(default_factory=dict)  # name -> {"runs": [keys]} | {"path": str}
     note: str = ""
+    basis: str = ""  # identity without code_version (see the module doc: lock freshness)
+
+    @property
+    def redo(self) -> bool:
+        """A run whose stored directory must be set aside before it runs (corrupt or stale)."""
+        return self.note.startswith((CORRUPT_NOTE, STALE_NOTE))
 
     def row(self) -> dict:
         return {
@@ -131,6 +149,8 @@ class StagePlan:
     lock: dict | None = None  # the lock file's content (frozen or finished validation)
     candidates: list[dict] | None = None  # validation: per-cell table once every round is finished
     ready_to_lock: bool = False
+    basis: str | None = None  # validation: hash of the bases of its first-round runs
+    lock_stale: str | None = None  # validation: why its lock file does not fit the current spec
 
 
 @dataclass
@@ -190,7 +210,10 @@ class Plan:
 
 
 def read_lock(path: Path) -> dict | None:
-    lock = read_json(path) if path.is_file() else None
+    try:
+        lock = read_json_checked(path, kind=None) if path.is_file() else None
+    except StoreError as e:
+        raise ValueError(f"lock file {e}") from None
     if lock is None:
         return None
     if not isinstance(lock, dict) or not all(k in lock.get("locked", {}) for k in SWEPT):
@@ -202,15 +225,61 @@ def lock_hash(lock: dict) -> str:
     return sha256_json({k: lock["locked"][k] for k in SWEPT})
 
 
-def _status(store: RunStore, key: str, deps_state: str) -> str:
-    st = store.run(key).state()
-    if st in ("done", "failed"):
-        return st
+class _Memo:
+    """Per-plan memo of run states and results hashes (a plan reads each run directory once)."""
+
+    def __init__(self, store: RunStore):
+        self.store = store
+        self.states: dict[str, str] = {}
+        self.hashes: dict[str, str | None] = {}
+
+    def state(self, key: str) -> str:
+        if key not in self.states:
+            self.states[key] = self.store.run(key).state()
+        return self.states[key]
+
+    def results_hash(self, key: str) -> str | None:
+        if key not in self.hashes:
+            try:
+                self.hashes[key] = self.store.run(key).results_hash() if self.state(key) == "done" else None
+            except (OSError, StoreError):
+                self.hashes[key] = None
+        return self.hashes[key]
+
+
+def _status(memo: _Memo, key: str, deps_state: str) -> tuple[str, str]:
+    """(status, note) of a planned run from its store state and its inputs' state."""
+    st = memo.state(key)
+    note = ""
+    if st == "corrupt":
+        probs = memo.store.run(key).problems()
+        note = CORRUPT_NOTE + (probs[0] if probs else "failed its checks") + " (redone)"
+        st = "todo"
+    elif st == "done":
+        consumed = memo.store.run(key).consumed() or {}
+        for dep, h in sorted(consumed.items()):
+            try:
+                now_h = memo.results_hash(dep)
+            except StoreError:
+                now_h = None
+            if now_h == h or now_h is None:  # None: the input is being redone; compared once it is done
+                continue
+            note = STALE_NOTE + f"input run {dep} has other results than when this run read it (redone)"
+            st = "todo"
+            break
+        else:
+            return "done", ""
+    if st == "failed":
+        return st, note
     if deps_state == "blocked":
-        return "blocked"
+        return "blocked", note
     if deps_state != "done":
-        return "waiting"
-    return st
+        return "waiting", note
+    return st, note
+
+
+def _basis(ident: dict, inputs_basis: dict) -> str:
+    return run_key({**{k: v for k, v in ident.items() if k != "code_version"}, "inputs": inputs_basis})
 
 
 def _cell_table(store: RunStore, runs: list[PlannedRun]) -> list[dict]:
@@ -259,6 +328,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
     names = study.upstream(only) if only else list(study.stages)
     stages: dict[str, StagePlan] = {}
     art_hash: dict[Path, str] = {}
+    memo = _Memo(store)
     for name in names:
         spec = study.stages[name]
         m = spec.model
@@ -266,6 +336,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
         base_cfg = {f: getattr(m, f).model_dump(mode="json") for f in m.run_fields()}
         # ---- inputs
         inputs_id: dict[str, Any] = {}
+        inputs_basis: dict[str, Any] = {}
         inputs_ctx: dict[str, Any] = {}
         deps: list[str] = []
         deps_state = "done"
@@ -274,7 +345,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
             if ref.kind == "artifact":
                 if ref.path not in art_hash:
                     art_hash[ref.path] = sha256_file(ref.path)
-                inputs_id[in_name] = "sha256:" + art_hash[ref.path]
+                inputs_id[in_name] = inputs_basis[in_name] = "sha256:" + art_hash[ref.path]
                 inputs_ctx[in_name] = {"path": str(ref.path)}
                 continue
             up = stages[ref.stage]
@@ -285,7 +356,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
                     inputs_id[in_name] = None
                 else:
                     lock = up.lock
-                    inputs_id[in_name] = "lock:" + lock_hash(lock)
+                    inputs_id[in_name] = inputs_basis[in_name] = "lock:" + lock_hash(lock)
                 continue
             keys = [r.key for r in up.runs]
             inputs_ctx[in_name] = {"runs": keys}
@@ -294,6 +365,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
                 inputs_id[in_name] = None
                 continue
             inputs_id[in_name] = sorted(keys)
+            inputs_basis[in_name] = sorted(r.basis for r in up.runs)
             deps += keys
             if any(r.status in ("failed", "blocked") for r in up.runs):
                 deps_state = "blocked"
@@ -308,24 +380,43 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
             ident = {"kind": m.kind, "config": cfg, "condition": condition, "params": params, "seed": seed,
                      "code_version": cv, "inputs": inputs_id}
             key = run_key(ident)
-            return PlannedRun(key, name, m.kind, condition, seed, params, _status(store, key, deps_state), res,
-                              rnd, cfg, ident, list(deps), inputs_ctx)
+            status, note = _status(memo, key, deps_state)
+            return PlannedRun(key, name, m.kind, condition, seed, params, status, res,
+                              rnd, cfg, ident, list(deps), inputs_ctx, note, _basis(ident, inputs_basis))
+
+        def round0() -> list[PlannedRun]:
+            runs = []
+            for combo in itertools.product(*(axes[k] for k in SWEPT)):
+                cell = dict(zip(SWEPT, combo))
+                cfg = json.loads(json.dumps(base_cfg))
+                cfg["sdo"].update(cell)
+                runs += [mk("sdo", cell, seed, cfg, 0) for seed in m.seeds]
+            return runs
 
         sp = StagePlan(name, m.kind, spec, [], "todo")
         if isinstance(m, ValidationStage):
             sp.lock_path = spec.lock_path(store.root)
             sp.lock = read_lock(sp.lock_path)
+            axes = {k: [_r(v) for v in getattr(m.grid, k)] for k in SWEPT}
+            if not unknown:
+                sp.basis = sha256_json(sorted(r.basis for r in round0()))
             if sp.lock is not None:
                 sp.status = "frozen"
+                if sp.lock.get("basis") and sp.basis and sp.lock["basis"] != sp.basis:
+                    sp.lock_stale = (f"{sp.lock_path}: the lock of stage '{name}' was chosen from other runs than "
+                                     f"this spec sweeps (grid, seeds, settings or an upstream stage changed); "
+                                     f"delete it to sweep again, or pass --reuse-lock to keep its values")
                 for c in sp.lock.get("candidates", []):  # shown, never run again
                     for rr in c.get("runs", []):
-                        st = store.run(rr["key"]).state()
+                        try:
+                            st = memo.state(rr["key"])
+                        except StoreError as e:
+                            raise ValueError(f"lock file {sp.lock_path}: {e.message}") from None
                         sp.runs.append(PlannedRun(rr["key"], name, m.kind, "sdo", rr["seed"],
                                                   {k: c[k] for k in SWEPT}, st if st in FINISHED else "frozen",
                                                   res, c.get("round"), note="frozen by lock file"))
                 stages[name] = sp
                 continue
-            axes = {k: [_r(v) for v in getattr(m.grid, k)] for k in SWEPT}
             all_runs: list[PlannedRun] = []
             seen: set[str] = set()
             for rnd in range(m.refine.rounds + 1):
@@ -402,6 +493,7 @@ def write_lock(sp: StagePlan, study: Study) -> dict:
         "best": {"mean_eval_return": best["mean_eval_return"], "std_eval_return": best["std_eval_return"],
                  "n": best["n"], "round": best["round"]},
         "candidates": sp.candidates, "created": now(),
+        "basis": sp.basis,  # what the lock was chosen from (checked against later plans)
     }
     atomic_write_json(sp.lock_path, lock)
     sp.lock = lock

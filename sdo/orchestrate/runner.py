@@ -1,6 +1,9 @@
 """The driver: plan, execute what is not done (topologically, replanning after every task), lock
 validation stages, sync MLflow, report. Exit codes: 0 all done, 1 some run failed, 2 refused input,
-130 interrupted (Ctrl-C: state left resumable)."""
+130 interrupted (Ctrl-C), 143 terminated (SIGTERM); both leave the state resumable.
+
+One driver per store: the driver holds ``<store>/.lock`` (``fcntl.flock``) for its lifetime; a
+second one is refused at once (or waits, ``wait=True``)."""
 from __future__ import annotations
 
 import os
@@ -16,9 +19,9 @@ from .executors import ExecutorError, InProcessExecutor, RayExecutor, _payload
 from .plan import Plan, make_plan, write_lock
 from .registry import RegistryError, get_stage, stage_modules
 from .spec import SpecError, Study, load_study
-from .store import RunStore
+from .store import RunStore, StoreBusy, StoreError
 
-EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 130, 143
 
 
 class EngineError(Exception):
@@ -51,8 +54,13 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
               tracking_uri: str | None = "sqlite:///mlflow.db", only: str | None = None,
               stages_modules: list[str] | tuple[str, ...] = (), retry_failed: bool = False,
               stream: TextIO | None = None, handle_sigint: bool = False, sync_every: float = 10.0,
-              report: bool = False, report_dir: str | os.PathLike | None = None) -> StudyResult:
-    """Run a study to completion (or until Ctrl-C). ``tracking_uri=None`` skips MLflow.
+              report: bool = False, report_dir: str | os.PathLike | None = None, wait: bool = False,
+              redo: bool = True, reuse_lock: bool = False) -> StudyResult:
+    """Run a study to completion (or until Ctrl-C / SIGTERM). ``tracking_uri=None`` skips MLflow.
+
+    ``wait``: wait for another driver of the same store instead of refusing. ``redo=False``: refuse
+    (one line naming the file) instead of redoing a corrupt run. ``reuse_lock``: keep a validation
+    lock file although it was chosen from other runs than the spec sweeps now.
 
     ``report=True`` builds the study report (``analysis``) once the runs are over (not after Ctrl-C),
     into ``report_dir`` (default ``reports/<study>/``); a report error is printed, never raised.
@@ -68,6 +76,56 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     plan = make_plan(study, st, only=only)
     modules = stage_modules(stages_modules)
     _check_registry(plan, modules)
+    store_lock = _lock_store(st, plan, wait, stream)
+    try:
+        return _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, executor=executor,
+                           ray_address=ray_address, ray_init=ray_init, tracking_uri=tracking_uri, only=only,
+                           retry_failed=retry_failed, stream=stream, handle_sigint=handle_sigint,
+                           sync_every=sync_every, report=report, report_dir=report_dir, redo=redo,
+                           reuse_lock=reuse_lock)
+    finally:
+        if store_lock is not None:
+            store_lock.release()
+
+
+def _lock_store(st: RunStore, plan: Plan, wait: bool, stream: TextIO):
+    """Take the store's lock (None: a read-only store with nothing to write)."""
+    import errno
+
+    try:
+        return st.lock(wait=wait, on_wait=lambda msg: stream.write(msg + "\n"))
+    except StoreBusy as e:
+        raise EngineError(str(e)) from None
+    except OSError as e:
+        if e.errno in (errno.EROFS, errno.EACCES, errno.EPERM) and not plan.runnable() and not any(
+                sp.ready_to_lock and sp.lock is None for sp in plan.stages.values()):
+            return None  # nothing will be written: a read-only store is fine
+        raise EngineError(f"store {st.root} is not writable ({e.strerror or e})") from None
+
+
+def check_plan(plan: Plan, redo: bool = True, reuse_lock: bool = False, stream: TextIO | None = None) -> None:
+    """Refuse a plan whose validation lock is stale (unless ``reuse_lock``) or, with ``redo=False``,
+    one with corrupt runs. Raises EngineError (one line)."""
+    for sp in plan.stages.values():
+        if sp.lock_stale:
+            if not reuse_lock:
+                raise EngineError(sp.lock_stale)
+            if stream is not None:
+                stream.write(f"[{sp.name}] --reuse-lock: keeping {sp.lock_path} although it was chosen from other runs\n")
+    if not redo:
+        for r in plan.runs:
+            if r.redo:
+                raise EngineError(f"{r.note.split(': ', 1)[1].removesuffix(' (redone)')} (run {r.key} of stage "
+                                  f"'{r.stage}'; --no-redo given, so it is not redone)")
+
+
+def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, executor, ray_address, ray_init,
+                tracking_uri, only, retry_failed, stream, handle_sigint, sync_every, report, report_dir, redo,
+                reuse_lock) -> StudyResult:
+    from .progress import make_reporter, print_summary
+
+    plan = make_plan(study, st, only=only)  # again: the store may have moved on while we waited
+    check_plan(plan, redo, reuse_lock, stream)
     if executor == "auto":
         executor = "ray" if (ray_address or ray_available()) else "inprocess"
     if executor == "ray":
@@ -95,34 +153,39 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
         except Exception as e:  # noqa: BLE001
             ex.shutdown()
             first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-            raise EngineError(f"MLflow at {tracking_uri} is not usable ({first}); run with --no-mlflow "
+            raise EngineError(f"MLflow at {tracking_uri} is not usable ({first}); start it, or run with --no-mlflow "
                               f"and `sdo-run sync {spec_path}` later") from None
         except BaseException:
             ex.shutdown()
             raise
-    st.root.mkdir(parents=True, exist_ok=True)
-    st.clear_stop()
+    if store_lock is not None:
+        st.root.mkdir(parents=True, exist_ok=True)
+        st.clear_stop()
     if retry_failed:
         for r in plan.runs:
             if r.status == "failed":
                 st.run(r.key).set_status("partial", reason="retry requested")
 
     stop = threading.Event()
-    old_handler = None
+    old_handlers: dict = {}
+    got_signal: list[int] = []
 
     def on_sigint(signum, frame):
         if stop.is_set():
             raise KeyboardInterrupt
+        got_signal.append(signum)
         stop.set()
         st.request_stop()
         ex_stop = getattr(ex, "request_stop", None)
         if ex_stop:
             ex_stop()
-        reporter.message("Ctrl-C: stopping after a checkpoint (press again to abort at once)")
+        what = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+        reporter.message(f"{what}: stopping after a checkpoint (again to abort at once)")
 
     reporter = make_reporter(stream)
     if handle_sigint and threading.current_thread() is threading.main_thread():
-        old_handler = signal.signal(signal.SIGINT, on_sigint)
+        for sig in (signal.SIGINT, signal.SIGTERM):  # SIGTERM: what a scheduler or `docker stop` sends
+            old_handlers[sig] = signal.signal(sig, on_sigint)
 
     attempted: dict[str, int] = {}
     sync_error: list[str] = []
@@ -230,11 +293,12 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
                 if stop_since is not None and time.monotonic() - stop_since > 120:
                     ex.cancel_all()
     finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGINT, old_handler)
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
         reporter.close()
         ex.shutdown()
-        st.clear_stop()
+        if store_lock is not None:
+            st.clear_stop()
     plan = make_plan(study, st, only=only)
     if tracker is not None and not sync_error:
         try:
@@ -256,7 +320,9 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     if tracking_uri:
         stream.write(f"MLflow: experiment '{study.name}' at {tracking_uri}; open it with "
                      f"`mlflow ui --backend-store-uri {tracking_uri}`\n")
-    code = EXIT_INTERRUPTED if interrupted else (EXIT_FAILED if failed or stuck else EXIT_OK)
+    code = EXIT_FAILED if failed or stuck else EXIT_OK
+    if interrupted:
+        code = EXIT_TERMINATED if got_signal and got_signal[0] == signal.SIGTERM else EXIT_INTERRUPTED
     return StudyResult(plan, code, interrupted, failed, tracking_uri)
 
 
@@ -277,16 +343,55 @@ def _build_report(spec_path, overrides, st: RunStore, report_dir) -> str:
     return (f"report: {res.index_html}" + (f" ({n_missing} item(s) missing, listed on the page)" if n_missing else ""))
 
 
-def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite:///mlflow.db", only=None) -> int:
+def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite:///mlflow.db", only=None,
+               wait: bool = False) -> int:
     """Re-sync the whole store into MLflow (e.g. after the server was down, or for run dirs made on a
     machine without MLflow). Returns the number of runs synced."""
     from .tracking import Tracker
 
     study = load_study(spec_path, overrides)
-    plan = make_plan(study, RunStore(store), only=only)
+    st = RunStore(store)
+    plan = make_plan(study, st, only=only)
     try:
-        tracker = Tracker(tracking_uri, plan).start()
-    except Exception as e:  # noqa: BLE001
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise EngineError(f"MLflow at {tracking_uri} is not usable ({first})") from None
-    return tracker.sync_plan(plan)
+        lock = st.lock(wait=wait)
+    except StoreBusy as e:
+        raise EngineError(str(e)) from None
+    try:
+        try:
+            tracker = Tracker(tracking_uri, plan).start()
+        except Exception as e:  # noqa: BLE001
+            first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+            raise EngineError(f"MLflow at {tracking_uri} is not usable ({first})") from None
+        return tracker.sync_plan(plan)
+    finally:
+        lock.release()
+
+
+def verify_study(spec_path, *, overrides=(), store="runs", only=None, stream: TextIO | None = None) -> int:
+    """Check every run directory of the store (and the spec's lock files): JSON files readable,
+    config.json hashing to its key, results/artifacts matching their records, every artifact its
+    sha256 and size, every checkpoint readable. Prints one line per problem; returns their number."""
+    stream = stream or sys.stdout
+    study = load_study(spec_path, overrides)
+    st = RunStore(store)
+    plan = make_plan(study, st, only=only)
+    n_bad = 0
+    keys = st.keys()
+    for k in keys:
+        rd = st.run(k)
+        probs = rd.problems(deep=True, cached=False)
+        for step, path in rd.ckpt._list():
+            try:
+                rd.ckpt._load(path)
+            except Exception as e:  # noqa: BLE001
+                probs.append(f"{path}: unreadable checkpoint ({type(e).__name__}); the previous one will be used")
+        for p in probs:
+            stream.write(p + "\n")
+        n_bad += len(probs)
+    for sp in plan.stages.values():
+        if sp.lock_stale:
+            stream.write(sp.lock_stale + "\n")
+            n_bad += 1
+    stream.write(f"verified {len(keys)} run directories in {st.root}: "
+                 + (f"{n_bad} problem(s)\n" if n_bad else "all checks pass\n"))
+    return n_bad

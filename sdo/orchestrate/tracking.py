@@ -16,15 +16,38 @@ on the next sync. ``mlflow`` is imported only when a Tracker starts.
 from __future__ import annotations
 
 import json
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 from .plan import Plan, PlannedRun, StagePlan, git_sha
 from .store import RunStore, atomic_write_json, read_json
 
 DEFAULT_URI = "sqlite:///mlflow.db"
 _MAX_PARAM = 6000
+
+
+def sqlite_path(uri: str) -> Path | None:
+    if uri.startswith("sqlite:///"):
+        return Path(uri[len("sqlite:///"):]).resolve()
+    return None
+
+
+def probe_server(uri: str, timeout: float = 3.0) -> None:
+    """For an http(s) tracking URI: refuse in seconds when nothing answers there (MLflow itself
+    would retry for minutes). Raises ConnectionError with one line."""
+    u = urlparse(uri)
+    if u.scheme not in ("http", "https"):
+        return
+    port = u.port or (443 if u.scheme == "https" else 80)
+    try:
+        with socket.create_connection((u.hostname or "localhost", port), timeout=timeout):
+            pass
+    except OSError as e:
+        raise ConnectionError(f"nothing answers at {u.hostname}:{port} ({e.strerror or type(e).__name__})") from None
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, str]:
@@ -54,8 +77,29 @@ class Tracker:
 
         logging.getLogger("mlflow").setLevel(logging.WARNING)
         logging.getLogger("alembic").setLevel(logging.WARNING)
+        probe_server(self.uri)
+        # a server that dies mid-run must cost seconds, not MLflow's ~250 s of retries; the first
+        # failed sync stops syncing (the store has everything: `sdo-run sync` later)
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "15")
         from mlflow.tracking import MlflowClient
 
+        db = sqlite_path(self.uri)
+        if db is not None:  # two drivers (two stores, one mlflow.db): one creates the schema at a time
+            import hashlib
+            import tempfile
+
+            from .store import StoreLock
+
+            # the lock file lives in the temp dir (sqlite is one host), never beside the db in a checkout
+            lock = Path(tempfile.gettempdir()) / f"sdo-mlflow-{hashlib.sha256(str(db).encode()).hexdigest()[:16]}.lock"
+            with StoreLock(lock, what=f"MLflow database {db}").acquire(wait=True):
+                self._open(MlflowClient)
+        else:
+            self._open(MlflowClient)
+        return self
+
+    def _open(self, MlflowClient) -> None:
         self.client = MlflowClient(tracking_uri=self.uri)
         exp = self.client.get_experiment_by_name(self.plan.study.name)
         if exp is None:
@@ -70,7 +114,6 @@ class Tracker:
             if exp.lifecycle_stage == "deleted":
                 self.client.restore_experiment(exp.experiment_id)
             self.exp_id = exp.experiment_id
-        return self
 
     def _common_tags(self) -> dict[str, str]:
         return {
