@@ -284,6 +284,16 @@ def _table_artifact(name, title, caption, df: pd.DataFrame, floatfmt=None) -> _A
     return _Artifact(name, title, "table", (df,), build, caption, {name: df})
 
 
+def _stale_output(out: Path, name: str) -> Path | None:
+    """``out / name`` when it lies inside ``out`` (a manifest never makes the report delete elsewhere)."""
+    try:
+        root = out.resolve()
+        p = (out / str(name)).resolve()
+    except (OSError, ValueError):
+        return None
+    return out / str(name) if p != root and root in p.parents else None
+
+
 def _load_manifest(path: Path) -> dict:
     if not path.exists():
         return {}
@@ -490,8 +500,8 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
     for name, prev in old.items():
         if name not in new_entries:
             for f in prev.get("outputs", []):
-                p = out / f
-                if p.exists() and p.is_file():
+                p = _stale_output(out, f)
+                if p is not None and p.exists() and p.is_file():
                     p.unlink()
     manifest = {
         "study": study,

@@ -6,15 +6,19 @@ paper's (Table 1, Table 4, Secs. 4.3-4.4) or LocoMuJoCo 1.0's where the paper is
 """
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_validator
+
+# value constraints (checked when a spec is loaded, before anything runs; a refusal names the field)
+Pos = Annotated[int, Field(ge=1)]  # a size or count
+Seed = Annotated[int, Field(ge=0, lt=2**31)]
 
 
 class Strict(BaseModel):
     """Base: strict types, unknown keys rejected, immutable."""
 
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------------------------- data
@@ -22,7 +26,7 @@ class AdapterSource(Strict):
     """Extra clips from a file in another format (see ``sdo.data.adapters``)."""
 
     format: Literal["locomujoco", "beyondmimic"]
-    path: str
+    path: str = Field(min_length=1)
     collection: str = "external"
     name: str | None = None
 
@@ -54,15 +58,15 @@ class ReferenceConfig(Strict):
             "walker/turn_right1",
         ]
     )
-    min_duration_s: float = 10.0
-    blend_s: float = 0.1
+    min_duration_s: float = Field(10.0, gt=0)
+    blend_s: float = Field(0.1, ge=0)
 
 
 class DatasetConfig(Strict):
     collections: list[str] = Field(default_factory=lambda: ["deepmimic", "walker"])
-    rate_hz: float = 100.0
+    rate_hz: float = Field(100.0, gt=0)
     mirror: bool = False  # add left-right mirrored copies of every clip ("<name>_mirror")
-    loop_cycles: int = 1  # looping clips are cycled this many times, root carried forward
+    loop_cycles: int = Field(1, ge=1)  # looping clips are cycled this many times, root carried forward
     roles: RolesConfig
     references: list[ReferenceConfig] = Field(default_factory=lambda: [ReferenceConfig()])
     adapters: list[AdapterSource] = Field(default_factory=list)
@@ -73,20 +77,20 @@ class DatasetConfig(Strict):
 class PredictorConfig(Strict):
     """Table 1 at full size by default."""
 
-    n_hist: int = 3
-    n_fut: int = 30
-    d_model: int = 512
-    heads: int = 8
-    enc_layers: int = 6
-    dec_layers: int = 6
-    ff_dim: int = 2048
-    latent_dim: int = 256
-    latent_hidden: int = 1024
-    refine_steps: int = 20
-    refine_blocks: int = 6
-    refine_hidden: int = 1024
-    time_dim: int = 256
-    dropout: float = 0.0
+    n_hist: Pos = 3
+    n_fut: Pos = 30
+    d_model: Pos = 512
+    heads: Pos = 8
+    enc_layers: Pos = 6
+    dec_layers: Pos = 6
+    ff_dim: Pos = 2048
+    latent_dim: Pos = 256
+    latent_hidden: Pos = 1024
+    refine_steps: Pos = 20
+    refine_blocks: Pos = 6
+    refine_hidden: Pos = 1024
+    time_dim: Pos = 256
+    dropout: float = Field(0.0, ge=0, lt=1)
     # zero-initialised refiner output layer: the refiner starts from (a shrunk copy of) the coarse
     # future and learns corrections to it (sdo/model/refiner.py)
     refine_zero_init: bool = True
@@ -94,55 +98,61 @@ class PredictorConfig(Strict):
     # the ground plane; see sdo.model.windows.anchor_windows). The predicted target gets it added back.
     anchor_xy: bool = True
 
+    @model_validator(mode="after")
+    def _heads_divide(self) -> "PredictorConfig":
+        if self.d_model % self.heads:
+            raise ValueError(f"heads={self.heads} does not divide d_model={self.d_model}")
+        return self
+
 
 class PredictorTrainConfig(Strict):
-    batch_size: int = 256
-    learning_rate: float = 3e-4
-    weight_decay: float = 1e-4
-    coarse_steps: int = 20000
-    refine_train_steps: int = 20000
-    eval_every: int = 500
-    patience: int = 10  # evaluations without held-out improvement before early stop
-    heldout_fraction: float = 0.1
+    batch_size: Pos = 256
+    learning_rate: float = Field(3e-4, gt=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    coarse_steps: Pos = 20000
+    refine_train_steps: Pos = 20000
+    eval_every: Pos = 500
+    patience: Pos = 10  # evaluations without held-out improvement before early stop
+    heldout_fraction: float = Field(0.1, gt=0, lt=1)
     # Cross-fitting: this fraction of the *training* windows (contiguous leak-free blocks per clip) is
     # kept away from stage 1 and is the refiner's training set in stage 2, so the refiner learns to
     # correct the coarse errors of windows the Transformer has not memorised. 0 = both stages train on
     # all training windows (a Transformer that overfits leaves the refiner nothing real to correct).
-    refine_fraction: float = 0.3
-    refine_learning_rate: float | None = None  # stage 2's learning rate (None: learning_rate)
-    checkpoint_every: int = 1000
-    max_grad_norm: float = 1.0
+    refine_fraction: float = Field(0.3, ge=0, lt=1)
+    refine_learning_rate: float | None = Field(None, gt=0)  # stage 2's learning rate (None: learning_rate)
+    checkpoint_every: Pos = 1000
+    max_grad_norm: float = Field(1.0, gt=0)
 
 
 # -------------------------------------------------------------------------------------- calibration
 class CalibrationConfig(Strict):
-    energy_clip: float = 3.0  # Eq. 10's clip
-    horizons: list[int] = Field(default_factory=lambda: [1, 5, 15, 30])  # Sec. 4.5
-    bootstrap_resamples: int = 1000
-    bootstrap_seed: int = 0
+    energy_clip: float = Field(3.0, gt=0)  # Eq. 10's clip
+    horizons: list[Pos] = Field(default_factory=lambda: [1, 5, 15, 30], min_length=1)  # Sec. 4.5
+    bootstrap_resamples: Pos = 1000
+    bootstrap_seed: Seed = 0
     # Floors on the expert state scales s_q, s_qd (Eqs. 15-16). A degree of freedom that barely moves
     # in the calibration clips (root height in walking: std ~1 cm) would otherwise turn millimetre
     # errors into distances of hundreds, and the agreement gate exp(-d/tau) would be 0 everywhere.
     # Units: metres / radians for qpos, m/s / rad/s for qvel. 0 disables the floor.
-    scale_floor_q: float = 0.05
-    scale_floor_qd: float = 0.5
+    scale_floor_q: float = Field(0.05, ge=0)
+    scale_floor_qd: float = Field(0.5, ge=0)
 
 
 # -------------------------------------------------------------------------------------------- control
 class MimicConfig(Strict):
     """LocoMuJoCo 1.0 MimicReward (its mimic example's weights)."""
 
-    w_qpos: float = 0.4
-    w_qvel: float = 0.2
-    w_rpos: float = 0.5
-    w_rquat: float = 0.3
-    w_rvel: float = 0.1
-    k_qpos: float = 10.0
-    k_qvel: float = 2.0
-    k_rpos: float = 100.0
-    k_rquat: float = 10.0
-    k_rvel: float = 0.1
-    action_penalty: float = 0.01
+    w_qpos: float = Field(0.4, ge=0)
+    w_qvel: float = Field(0.2, ge=0)
+    w_rpos: float = Field(0.5, ge=0)
+    w_rquat: float = Field(0.3, ge=0)
+    w_rvel: float = Field(0.1, ge=0)
+    k_qpos: float = Field(10.0, ge=0)
+    k_qvel: float = Field(2.0, ge=0)
+    k_rpos: float = Field(100.0, ge=0)
+    k_rquat: float = Field(10.0, ge=0)
+    k_rvel: float = Field(0.1, ge=0)
+    action_penalty: float = Field(0.01, ge=0)
     sites: list[str] = Field(
         default_factory=lambda: ["upper_body", "right_hand", "left_hand", "right_foot", "left_foot"]
     )
@@ -152,13 +162,13 @@ class EnvConfig(Strict):
     # trajectories to track (dataset names); None = the stage's role: the validation subset for a
     # validation stage, the formal reference for diagnostic and formal stages
     references: list[str] | None = None
-    episode_steps: int = 1000
-    physics_dt: float = 0.002
-    substeps: int = 5
-    height_tolerance: float = 0.3
-    orientation_tolerance: float = 1.0  # radians of root-orientation error before termination
-    solver_iterations: int = 4
-    ls_iterations: int = 4
+    episode_steps: Pos = 1000
+    physics_dt: float = Field(0.002, gt=0)
+    substeps: Pos = 5
+    height_tolerance: float = Field(0.3, gt=0)
+    orientation_tolerance: float = Field(1.0, gt=0)  # radians of root-orientation error before termination
+    solver_iterations: Pos = 4
+    ls_iterations: Pos = 4
     # the constraint solver; None keeps the model's own (the exported humanoid's is Newton). CG at 4 / 4
     # is about as far from a converged solve as Newton at 2 / 2 and 20 % faster on an H200
     # (reports/README.md, Session 6)
@@ -178,26 +188,26 @@ class EnvConfig(Strict):
 class PPOConfig(Strict):
     """Table 4 / LocoMuJoCo 1.0 defaults."""
 
-    total_timesteps: int = 300_000_000
-    num_envs: int = 2048
-    num_steps: int = 200
-    update_epochs: int = 4
-    num_minibatches: int = 32
-    learning_rate: float = 1e-4
-    adam_eps: float = 1e-5
-    max_grad_norm: float = 0.5
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
+    total_timesteps: Pos = 300_000_000
+    num_envs: Pos = 2048
+    num_steps: Pos = 200
+    update_epochs: Pos = 4
+    num_minibatches: Pos = 32
+    learning_rate: float = Field(1e-4, gt=0)
+    adam_eps: float = Field(1e-5, gt=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+    gamma: float = Field(0.99, gt=0, le=1)
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    clip_eps: float = Field(0.2, gt=0)
     clip_value: bool = True
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0
-    hidden: list[int] = Field(default_factory=lambda: [512, 256])
+    vf_coef: float = Field(0.5, ge=0)
+    ent_coef: float = Field(0.0, ge=0)
+    hidden: list[Pos] = Field(default_factory=lambda: [512, 256], min_length=1)
     activation: Literal["tanh", "relu"] = "tanh"
-    action_std: float = 0.2
+    action_std: float = Field(0.2, gt=0)
     normalize_obs: bool = True
     normalize_reward: bool = True
-    checkpoint_every: int = 10  # updates
+    checkpoint_every: Pos = 10  # updates
 
     @model_validator(mode="after")
     def _divisible(self) -> "PPOConfig":
@@ -216,20 +226,20 @@ class PPOConfig(Strict):
 class SDOConfig(Strict):
     """Eqs. 14-22 settings; the formal values of Eq. 23 by default."""
 
-    beta: float = 0.05
-    lambda_ref: float = 2.0
-    tau_energy: float = 1.0
-    tau_distance: float = 0.5
-    w_pos: float = 1.0
-    w_vel: float = 1.0
-    w_rot: float = 1.0
+    beta: float = Field(0.05, ge=0)
+    lambda_ref: float = Field(2.0, ge=0)
+    tau_energy: float = Field(1.0, gt=0)
+    tau_distance: float = Field(0.5, gt=0)
+    w_pos: float = Field(1.0, ge=0)
+    w_vel: float = Field(1.0, ge=0)
+    w_rot: float = Field(1.0, ge=0)
     ungated: bool = False  # c_t = 1 (Eq. 22)
 
 
 class EvalConfig(Strict):
     """Sec. 4.4's common evaluator."""
 
-    num_envs: int = 32
-    steps: int = 1000
-    beta_eval: float = 0.0
+    num_envs: Pos = 32
+    steps: Pos = 1000
+    beta_eval: float = Field(0.0, ge=0)
     deterministic: bool = True

@@ -45,7 +45,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from .spec import SWEPT, StageSpec, Study, ValidationStage, canonical_json, sha256_json
+from .spec import SWEPT, StageSpec, Study, ValidationStage, canonical_json, display_path, sha256_json
 from .store import RunStore, StoreError, read_json, read_json_checked, sha256_file
 
 SDO_ROOT = Path(__file__).resolve().parents[1]
@@ -403,7 +403,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
             if sp.lock is not None:
                 sp.status = "frozen"
                 if sp.lock.get("basis") and sp.basis and sp.lock["basis"] != sp.basis:
-                    sp.lock_stale = (f"{sp.lock_path}: the lock of stage '{name}' was chosen from other runs than "
+                    sp.lock_stale = (f"{display_path(sp.lock_path)}: the lock of stage '{name}' was chosen from other runs than "
                                      f"this spec sweeps (grid, seeds, settings or an upstream stage changed); "
                                      f"delete it to sweep again, or pass --reuse-lock to keep its values")
                 for c in sp.lock.get("candidates", []):  # shown, never run again

@@ -12,6 +12,12 @@ pulled in as inputs). A stage names its inputs as references:
 
 Every problem is raised as :class:`SpecError`, whose ``str()`` is ONE line
 ``<file>: <field.path>: <message>``; the CLI prints it and exits 2 before anything is written.
+
+YAML is read as data only: tags are refused, a key repeated in one mapping is refused (with both
+lines), and aliases are bounded (the document, aliases expanded, may hold at most ``MAX_NODES``
+nodes, counted without expanding them), so an alias bomb is refused in milliseconds. Values are range
+checked by the models (``sdo.config``), names (``study``, stage names) are plain names that can never
+be paths, seeds and conditions are unique, and a ``store:`` lock file stays inside the store.
 """
 from __future__ import annotations
 
@@ -20,10 +26,11 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+import re
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from sdo.config import (
     CalibrationConfig,
@@ -38,6 +45,9 @@ from sdo.config import (
 
 KINDS = ("dataset", "pretrain", "calibration", "validation", "diagnostic", "formal")
 SWEPT = ("beta", "lambda_ref", "tau_energy", "tau_distance")
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # study and stage names: never a path, <= 64 chars
+MAX_NODES = 100_000  # YAML nodes of a spec, aliases expanded (the largest shipped spec has < 1,000)
+Seed = Annotated[int, Field(ge=0, lt=2**31)]
 
 
 class SpecError(Exception):
@@ -62,7 +72,16 @@ def display_path(p: str | os.PathLike) -> str:
 
 # --------------------------------------------------------------------------------------- models
 class _M(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
+
+
+def _unique(values: list, what: str) -> list:
+    seen = set()
+    for v in values:
+        if v in seen:
+            raise ValueError(f"{what} {v!r} is listed twice (each would run the same runs again)")
+        seen.add(v)
+    return values
 
 
 class Resources(_M):
@@ -72,10 +91,15 @@ class Resources(_M):
 
 
 class Grid(_M):
-    beta: list[float] = Field(min_length=1)
-    lambda_ref: list[float] = Field(min_length=1)
-    tau_energy: list[float] = Field(min_length=1)
-    tau_distance: list[float] = Field(min_length=1)
+    beta: list[Annotated[float, Field(ge=0)]] = Field(min_length=1)
+    lambda_ref: list[Annotated[float, Field(ge=0)]] = Field(min_length=1)
+    tau_energy: list[Annotated[float, Field(gt=0)]] = Field(min_length=1)
+    tau_distance: list[Annotated[float, Field(gt=0)]] = Field(min_length=1)
+
+    @field_validator("beta", "lambda_ref", "tau_energy", "tau_distance")
+    @classmethod
+    def _distinct(cls, v: list[float]) -> list[float]:
+        return _unique(v, "value")
 
 
 class Refine(_M):
@@ -86,7 +110,7 @@ class Refine(_M):
 
 class StageBase(_M):
     kind: str
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    name: str = Field(min_length=1, pattern=NAME_PATTERN)
     inputs: dict[str, str] = Field(default_factory=dict)
     resources: Resources = Field(default_factory=Resources)
 
@@ -110,7 +134,7 @@ class StageBase(_M):
 class DatasetStage(StageBase):
     kind: Literal["dataset"]
     data: DatasetConfig
-    seed: int = 0
+    seed: Seed = 0
 
     def run_fields(self):
         return ("data",)
@@ -120,7 +144,7 @@ class PretrainStage(StageBase):
     kind: Literal["pretrain"]
     model: PredictorConfig = Field(default_factory=PredictorConfig)
     train: PredictorTrainConfig = Field(default_factory=PredictorTrainConfig)
-    seed: int = 0
+    seed: Seed = 0
 
     @classmethod
     def required_inputs(cls):
@@ -133,7 +157,7 @@ class PretrainStage(StageBase):
 class CalibrationStage(StageBase):
     kind: Literal["calibration"]
     calibration: CalibrationConfig = Field(default_factory=CalibrationConfig)
-    seed: int = 0
+    seed: Seed = 0
 
     @classmethod
     def required_inputs(cls):
@@ -157,9 +181,21 @@ class ValidationStage(_ControlStage):
     kind: Literal["validation"]
     grid: Grid
     refine: Refine = Field(default_factory=Refine)
-    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
+    seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
     selection: Literal["max_mean_eval_return"] = "max_mean_eval_return"
     lock_file: str = Field(min_length=1)
+
+    _seeds = field_validator("seeds")(lambda v: _unique(v, "seed"))
+
+    @field_validator("lock_file")
+    @classmethod
+    def _lock_inside(cls, v: str) -> str:
+        if v.startswith("store:"):
+            rel = v[len("store:"):]
+            parts = Path(rel).parts
+            if not rel.strip("/") or Path(rel).is_absolute() or ".." in parts:
+                raise ValueError(f"'{v}': a store: lock file is a path inside the store (no '..', not absolute)")
+        return v
 
     @classmethod
     def required_inputs(cls):
@@ -171,7 +207,10 @@ class DiagnosticStage(_ControlStage):
     conditions: list[Literal["baseline", "ungated", "sdo"]] = Field(
         default_factory=lambda: ["baseline", "ungated", "sdo"], min_length=1
     )
-    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
+    seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
+
+    _seeds = field_validator("seeds")(lambda v: _unique(v, "seed"))
+    _conds = field_validator("conditions")(lambda v: _unique(v, "condition"))
 
     @classmethod
     def required_inputs(cls):
@@ -181,7 +220,10 @@ class DiagnosticStage(_ControlStage):
 class FormalStage(_ControlStage):
     kind: Literal["formal"]
     conditions: list[Literal["baseline", "sdo"]] = Field(default_factory=lambda: ["baseline", "sdo"], min_length=1)
-    seeds: list[int] = Field(default_factory=lambda: [0, 1, 2, 3, 4], min_length=1)
+    seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2, 3, 4], min_length=1)
+
+    _seeds = field_validator("seeds")(lambda v: _unique(v, "seed"))
+    _conds = field_validator("conditions")(lambda v: _unique(v, "condition"))
 
     @classmethod
     def required_inputs(cls):
@@ -269,8 +311,11 @@ class StageSpec:
         if isinstance(self.model, ValidationStage):
             text = self.model.lock_file
             if text.startswith("store:"):
-                root = Path(store_root) if store_root is not None else Path("runs")
-                return (root / text[len("store:"):].lstrip("/")).resolve()
+                root = (Path(store_root) if store_root is not None else Path("runs")).resolve()
+                p = (root / text[len("store:"):].lstrip("/")).resolve()
+                if p != root and root not in p.parents:  # a symlink out of the store
+                    raise SpecError(self.file, self.where("lock_file"), f"'{text}' resolves outside the store {root}")
+                return p
             p = Path(text)
             return p if p.is_absolute() else (self.file.parent / p).resolve()
         return None
@@ -330,6 +375,81 @@ def _fmt_loc(loc: tuple, prefix: str = "") -> str:
     return out
 
 
+class _YAMLRefused(Exception):
+    def __init__(self, where: str, message: str):
+        self.where, self.message = where, message
+        super().__init__(message)
+
+
+def _at(mark) -> str:
+    return f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+
+
+class _SpecLoader(yaml.SafeLoader):
+    """SafeLoader that refuses duplicate keys and bounds what aliases expand to."""
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen: dict = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    hash(key)
+                except TypeError:
+                    continue  # SafeLoader refuses it below with its own message
+                if key in seen:
+                    raise _YAMLRefused(_at(key_node.start_mark),
+                                       f"duplicate key {key!r} (first on line {seen[key].line + 1}); "
+                                       f"a key may appear once in a mapping")
+                seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+
+def _expanded_size(root, limit: int) -> int:
+    """Nodes of the document with every alias expanded, counted on the node graph (aliases are
+    shared node objects there), so a bomb is measured without being expanded."""
+    memo: dict[int, int] = {}
+    busy: set[int] = set()
+
+    def size(n) -> int:
+        k = id(n)
+        if k in memo:
+            return memo[k]
+        if k in busy:
+            raise _YAMLRefused(_at(n.start_mark), "recursive alias (a structure that contains itself)")
+        busy.add(k)
+        if isinstance(n, yaml.MappingNode):
+            t = 1 + sum(size(a) + size(b) for a, b in n.value)
+        elif isinstance(n, yaml.SequenceNode):
+            t = 1 + sum(size(c) for c in n.value)
+        else:
+            t = 1
+        busy.discard(k)
+        memo[k] = t = min(t, limit + 1)
+        return t
+
+    return size(root)
+
+
+def safe_yaml(text: str, max_nodes: int = MAX_NODES) -> Any:
+    """Parse YAML as plain data: tags refused (ConstructorError), duplicate keys and alias bombs
+    refused (_YAMLRefused)."""
+    loader = _SpecLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        n = _expanded_size(node, max_nodes)
+        if n > max_nodes:
+            raise _YAMLRefused("", f"the document expands to more than {max_nodes:,} nodes through its aliases "
+                                   f"(an alias bomb?); write the values out or use fewer aliases")
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
 def _read_yaml(path: Path) -> Any:
     try:
         text = path.read_text()
@@ -338,7 +458,11 @@ def _read_yaml(path: Path) -> Any:
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as e:
         raise SpecError(path, "", f"cannot read: {e.__class__.__name__}") from None
     try:
-        return yaml.safe_load(text)
+        return safe_yaml(text)
+    except _YAMLRefused as e:
+        raise SpecError(path, e.where, e.message) from None
+    except RecursionError:
+        raise SpecError(path, "", "YAML nested too deeply") from None
     except yaml.constructor.ConstructorError as e:
         mark = e.problem_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else ""
@@ -365,8 +489,10 @@ def _parse_override(text: str) -> tuple[list[str | int], Any]:
             raise SpecError(None, f"--set {text}", "empty field name in path")
         parts.append(int(tok) if tok.isdigit() else tok)
     try:
-        value = yaml.safe_load(raw) if raw != "" else ""
-    except yaml.YAMLError:
+        value = safe_yaml(raw) if raw != "" else ""
+    except _YAMLRefused as e:
+        raise SpecError(None, f"--set {text}", e.message) from None
+    except (yaml.YAMLError, RecursionError):
         raise SpecError(None, f"--set {text}", "value is not valid YAML") from None
     return parts, value
 
@@ -435,6 +561,9 @@ class _Loader:
                 raise SpecError(path, "study", "Field required")
             if not isinstance(study, str) or not study.strip():
                 raise SpecError(path, "study", "Input should be a non-empty string")
+            if not re.match(NAME_PATTERN, study):
+                raise SpecError(path, "study", f"'{study}' is not a plain name (letters, digits, '_', '.', '-'; "
+                                               f"starting with a letter or digit; at most 64 characters)")
             self.study = study
         includes = data.pop("include", [])
         if not isinstance(includes, list) or not all(isinstance(x, str) for x in includes):
