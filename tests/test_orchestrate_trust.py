@@ -473,3 +473,18 @@ def test_compose_binds_mlflow_to_loopback():
 
     doc = yaml.safe_load((REPO / "docker" / "compose.yaml").read_text())
     assert all(p.startswith("127.0.0.1:") for p in doc["services"]["mlflow"]["ports"])
+
+
+@pytest.mark.parametrize("override,where,text", [
+    ("data.data.roles.pretrain=[walker/nosuch]", "stages[0].data.roles.pretrain[0]", "'walker/nosuch' matches no clip"),
+    ("data.data.roles.validation=[deepmimic/walk,nosuch_*]", "stages[0].data.roles.validation[1]", "matches no clip"),
+    ("data.data.references=[{name: r, segments: [walker/nosuch]}]", "stages[0].data.references[0].segments[0]",
+     "unknown clip 'walker/nosuch'"),
+    ("sweep.env.references=[walk_turn,nosuch]", "stages[3].env.references[1]",
+     "'nosuch' is not a trajectory of the dataset of stage 'data'"),
+])
+def test_clip_and_reference_names_checked_at_plan_time(tmp_path, override, where, text):
+    d = workdir(tmp_path)
+    err = one_line(sdo_run(d, "pipeline.yaml", "--dry-run", "--set", override))
+    assert err.startswith(f"pipeline.yaml: {where}: ") and text in err, err
+    assert not (d / "runs").exists()

@@ -317,6 +317,76 @@ def select_best(table: list[dict]) -> dict | None:
     return best
 
 
+@lru_cache(maxsize=8)
+def _corpus(collections: tuple[str, ...]) -> dict[str, str] | None:
+    """``{clip name: collection}`` of the pybullet corpus (None where it cannot be listed here)."""
+    try:
+        from sdo.data.clips import discover_clips
+
+        return {k.split("/", 1)[1]: k.split("/", 1)[0] for k in discover_clips(collections)}
+    except Exception:  # noqa: BLE001 - no pybullet_data, unknown collection: the dataset stage says so
+        return None
+
+
+def _catalogue(cfg) -> dict[str, str] | None:
+    """Trajectory names a DatasetConfig will hold -> collection (None: not known before it runs)."""
+    if cfg.from_file or cfg.adapters:
+        return None
+    clips = _corpus(tuple(cfg.collections))
+    if clips is None:
+        return None
+    out = dict(clips)
+    if cfg.mirror:
+        out.update({f"{n}_mirror": c for n, c in clips.items()})
+    out.update({r.name: "reference" for r in cfg.references})
+    return out
+
+
+def check_names(study: Study, names: list[str]) -> None:
+    """Clip and reference names of the planned stages against the corpus catalogue, before anything
+    runs (the dataset stage would otherwise find them only when reached). SpecError names the field."""
+    from fnmatch import fnmatchcase
+
+    from .spec import DatasetStage, SpecError, _ControlStage
+
+    cats: dict[str, dict | None] = {}
+    for name in names:
+        spec = study.stages[name]
+        m = spec.model
+        if isinstance(m, DatasetStage):
+            cat = cats[name] = _catalogue(m.data)
+            clips = _corpus(tuple(m.data.collections))
+            if clips is not None and not (m.data.from_file or m.data.adapters):
+                for i, ref in enumerate(m.data.references):
+                    for j, seg in enumerate(ref.segments):
+                        col, _, clip = seg.partition("/")
+                        if clips.get(clip) != col:
+                            raise SpecError(spec.file, spec.where(f"data.references[{i}].segments[{j}]"),
+                                            f"unknown clip '{seg}' (the corpus has {len(clips)} clips of "
+                                            f"{', '.join(m.data.collections)}; `sdo-data list` shows them)")
+            if cat is None:
+                continue
+            for role in ("pretrain", "calibration", "validation", "formal"):
+                for j, pat in enumerate(getattr(m.data.roles, role)):
+                    if "/" in pat:
+                        col, pn = pat.split("/", 1)
+                        hit = any(fnmatchcase(c, col) and fnmatchcase(n, pn) for n, c in cat.items())
+                    else:
+                        hit = any(fnmatchcase(n, pat) for n in cat)
+                    if not hit:
+                        raise SpecError(spec.file, spec.where(f"data.roles.{role}[{j}]"),
+                                        f"'{pat}' matches no clip or reference of the dataset")
+        elif isinstance(m, _ControlStage) and m.env.references and "data" in spec.inputs:
+            ref = spec.inputs["data"]
+            if ref.kind != "stage" or ref.stage not in cats:
+                continue
+            cat = cats[ref.stage]
+            for j, r in enumerate(m.env.references):
+                if cat is not None and r not in cat:
+                    raise SpecError(spec.file, spec.where(f"env.references[{j}]"),
+                                    f"'{r}' is not a trajectory of the dataset of stage '{ref.stage}'")
+
+
 def make_plan(study: Study, store: RunStore | str | Path, *, code_version_override: str | None = None,
               only: str | None = None) -> Plan:
     store = store if isinstance(store, RunStore) else RunStore(store)
@@ -326,6 +396,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
 
         raise SpecError(study.file, "--only", f"unknown stage '{only}'")
     names = study.upstream(only) if only else list(study.stages)
+    check_names(study, names)
     stages: dict[str, StagePlan] = {}
     art_hash: dict[Path, str] = {}
     memo = _Memo(store)

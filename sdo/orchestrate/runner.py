@@ -362,7 +362,10 @@ def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite://
         except Exception as e:  # noqa: BLE001
             first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
             raise EngineError(f"MLflow at {tracking_uri} is not usable ({first})") from None
-        return tracker.sync_plan(plan)
+        n = tracker.sync_plan(plan)
+        for line in tracker.skipped:
+            sys.stderr.write(f"not synced: {line}\n")
+        return n
     finally:
         lock.release()
 

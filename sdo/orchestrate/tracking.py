@@ -24,7 +24,7 @@ from typing import Any
 from urllib.parse import urlparse
 
 from .plan import Plan, PlannedRun, StagePlan, git_sha
-from .store import RunStore, atomic_write_json, read_json
+from .store import RunStore, StoreError, atomic_write_json, read_json_checked
 
 DEFAULT_URI = "sqlite:///mlflow.db"
 _MAX_PARAM = 6000
@@ -70,6 +70,7 @@ class Tracker:
         self.exp_id: str | None = None
         self._parents: dict[str, str] = {}
         self._reconciled: set[str] = set()
+        self.skipped: list[str] = []  # runs sync_plan left out, one line each
 
     # -- setup (before any worker starts: sqlite schema creation must not race)
     def start(self) -> "Tracker":
@@ -163,11 +164,18 @@ class Tracker:
     def _meta_path(self, key: str) -> Path:
         return self.store.run(key).path / "mlflow.json"
 
+    def _all_meta(self, key: str) -> dict:
+        try:
+            return read_json_checked(self._meta_path(key), {}) or {}
+        except StoreError:  # unreadable: the MLflow run is found again by its sdo.run_key tag
+            return {}
+
     def _meta(self, key: str) -> dict:
-        return (read_json(self._meta_path(key), {}) or {}).get(self.uri, {})
+        m = self._all_meta(key).get(self.uri, {})
+        return m if isinstance(m, dict) else {}
 
     def _save_meta(self, key: str, m: dict) -> None:
-        allm = read_json(self._meta_path(key), {}) or {}
+        allm = self._all_meta(key)
         allm[self.uri] = m
         atomic_write_json(self._meta_path(key), allm)
 
@@ -277,7 +285,14 @@ class Tracker:
         for sp in plan.stages.values():
             for r in sp.runs:
                 if r.key and self.store.run(r.key).exists():
-                    self.sync_run(r)
+                    if r.redo:  # corrupt or stale: synced once it is redone
+                        self.skipped.append(f"{r.key}: {r.note}")
+                        continue
+                    try:
+                        self.sync_run(r)
+                    except StoreError as e:  # an unreadable run file: named, the others still synced
+                        self.skipped.append(str(e))
+                        continue
                     n += 1
             if sp.status in ("done", "frozen", "failed") and any(
                     r.key and self.store.run(r.key).exists() for r in sp.runs):
