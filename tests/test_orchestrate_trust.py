@@ -488,3 +488,48 @@ def test_clip_and_reference_names_checked_at_plan_time(tmp_path, override, where
     err = one_line(sdo_run(d, "pipeline.yaml", "--dry-run", "--set", override))
     assert err.startswith(f"pipeline.yaml: {where}: ") and text in err, err
     assert not (d / "runs").exists()
+
+
+def test_disk_full_marks_the_run_and_never_raises(tmp_path, monkeypatch):
+    """A stage hitting ENOSPC: the run is failed with the reason in one line; when even the status
+    cannot be written the outcome still reaches the driver (no traceback, no empty error.txt)."""
+    import errno
+
+    from sdo.orchestrate import executors
+    from sdo.orchestrate.registry import StageFn
+    from sdo.orchestrate.store import RunDir
+
+    def full(ctx):
+        raise OSError(errno.ENOSPC, "No space left on device", str(ctx.run_dir / "artifacts" / "x.bin"))
+
+    monkeypatch.setattr(executors, "get_stage", lambda kind, modules=None: StageFn("dataset", full, False))
+    ident = {"kind": "dataset", "config": {}, "condition": "", "params": {}, "seed": 0, "code_version": "t",
+             "inputs": {}}
+    from sdo.orchestrate.plan import run_key
+
+    key = run_key(ident)
+    payload = {"key": key, "stage": "data", "kind": "dataset", "condition": "", "seed": 0, "params": {},
+               "config": {"data": {"roles": {"pretrain": [], "calibration": [], "validation": []}}},
+               "identity": ident, "inputs": {}, "round": None, "study": "s", "resources": {}, "deps": []}
+    out = executors.run_group(str(tmp_path), [payload], [])
+    assert out[0]["status"] == "failed" and "No space left on device" in out[0]["reason"]
+    rd = RunStore(tmp_path).run(key)
+    assert rd.status()["status"] == "failed" and "No space left" in (rd.path / "error.txt").read_text()
+
+    real = RunDir.set_status
+
+    def no_space(self, status, **kw):
+        if status == "failed":
+            raise OSError(errno.ENOSPC, "No space left on device", str(self.path / "status.json"))
+        return real(self, status, **kw)
+
+    monkeypatch.setattr(RunDir, "set_status", no_space)
+    out = executors.run_group(str(tmp_path), [payload], [])
+    assert out[0]["status"] == "failed" and "status not written" in out[0]["reason"], out
+    assert RunStore(tmp_path).run(key).state() in ("todo", "partial")  # left 'running': planned to run again
+
+
+def test_unwritable_store_one_line(tmp_path):
+    d = workdir(tmp_path)
+    err = one_line(sdo_run(d, "data.yaml", "--executor", "inprocess", "--no-mlflow", "--store", "/proc/sdo-no-store"))
+    assert err.startswith("store /proc/sdo-no-store is not writable"), err
