@@ -533,3 +533,17 @@ def test_unwritable_store_one_line(tmp_path):
     d = workdir(tmp_path)
     err = one_line(sdo_run(d, "data.yaml", "--executor", "inprocess", "--no-mlflow", "--store", "/proc/sdo-no-store"))
     assert err.startswith("store /proc/sdo-no-store is not writable"), err
+
+
+def test_corrupt_run_with_mlflow_then_sync(tmp_path, calib_ref):
+    """A corrupt run neither stops MLflow syncing of the others nor breaks `sdo-run sync`."""
+    d = workdir(tmp_path)
+    shutil.copytree(calib_ref / "runs", d / "runs")
+    k = keys_of(d)
+    cfg = d / "runs" / k["data"] / "config.json"
+    cfg.write_text(cfg.read_text()[:-20])
+    r = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--only", "calibration")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stdout + r.stderr
+    assert "MLflow sync failed" not in r.stdout and "not fully synced" not in r.stdout, r.stdout
+    s = sdo_run(d, "sync", "pipeline.yaml")
+    assert s.returncode == 0 and "synced 3 runs" in s.stdout, s.stdout + s.stderr

@@ -197,8 +197,11 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
             return
         try:
             for k in keys:
-                if k in by_key:
-                    tracker.sync_run(by_key[k])
+                if k in by_key and not by_key[k].redo:  # a corrupt run is synced once it is redone
+                    try:
+                        tracker.sync_run(by_key[k])
+                    except StoreError:  # an unreadable run file: this run waits for `sdo-run sync`
+                        continue
         except Exception as e:  # noqa: BLE001 - MLflow down: keep running, the store has everything
             sync_error.append(f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}")
             reporter.message(f"MLflow sync failed ({sync_error[0]}); continuing without it. "
