@@ -16,15 +16,38 @@ on the next sync. ``mlflow`` is imported only when a Tracker starts.
 from __future__ import annotations
 
 import json
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlparse
 
 from .plan import Plan, PlannedRun, StagePlan, git_sha
-from .store import RunStore, atomic_write_json, read_json
+from .store import RunStore, StoreError, atomic_write_json, read_json_checked
 
 DEFAULT_URI = "sqlite:///mlflow.db"
 _MAX_PARAM = 6000
+
+
+def sqlite_path(uri: str) -> Path | None:
+    if uri.startswith("sqlite:///"):
+        return Path(uri[len("sqlite:///"):]).resolve()
+    return None
+
+
+def probe_server(uri: str, timeout: float = 3.0) -> None:
+    """For an http(s) tracking URI: refuse in seconds when nothing answers there (MLflow itself
+    would retry for minutes). Raises ConnectionError with one line."""
+    u = urlparse(uri)
+    if u.scheme not in ("http", "https"):
+        return
+    port = u.port or (443 if u.scheme == "https" else 80)
+    try:
+        with socket.create_connection((u.hostname or "localhost", port), timeout=timeout):
+            pass
+    except OSError as e:
+        raise ConnectionError(f"nothing answers at {u.hostname}:{port} ({e.strerror or type(e).__name__})") from None
 
 
 def flatten(d: Any, prefix: str = "") -> dict[str, str]:
@@ -47,6 +70,7 @@ class Tracker:
         self.exp_id: str | None = None
         self._parents: dict[str, str] = {}
         self._reconciled: set[str] = set()
+        self.skipped: list[str] = []  # runs sync_plan left out, one line each
 
     # -- setup (before any worker starts: sqlite schema creation must not race)
     def start(self) -> "Tracker":
@@ -54,8 +78,29 @@ class Tracker:
 
         logging.getLogger("mlflow").setLevel(logging.WARNING)
         logging.getLogger("alembic").setLevel(logging.WARNING)
+        probe_server(self.uri)
+        # a server that dies mid-run must cost seconds, not MLflow's ~250 s of retries; the first
+        # failed sync stops syncing (the store has everything: `sdo-run sync` later)
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "15")
         from mlflow.tracking import MlflowClient
 
+        db = sqlite_path(self.uri)
+        if db is not None:  # two drivers (two stores, one mlflow.db): one creates the schema at a time
+            import hashlib
+            import tempfile
+
+            from .store import StoreLock
+
+            # the lock file lives in the temp dir (sqlite is one host), never beside the db in a checkout
+            lock = Path(tempfile.gettempdir()) / f"sdo-mlflow-{hashlib.sha256(str(db).encode()).hexdigest()[:16]}.lock"
+            with StoreLock(lock, what=f"MLflow database {db}").acquire(wait=True):
+                self._open(MlflowClient)
+        else:
+            self._open(MlflowClient)
+        return self
+
+    def _open(self, MlflowClient) -> None:
         self.client = MlflowClient(tracking_uri=self.uri)
         exp = self.client.get_experiment_by_name(self.plan.study.name)
         if exp is None:
@@ -70,7 +115,6 @@ class Tracker:
             if exp.lifecycle_stage == "deleted":
                 self.client.restore_experiment(exp.experiment_id)
             self.exp_id = exp.experiment_id
-        return self
 
     def _common_tags(self) -> dict[str, str]:
         return {
@@ -120,11 +164,18 @@ class Tracker:
     def _meta_path(self, key: str) -> Path:
         return self.store.run(key).path / "mlflow.json"
 
+    def _all_meta(self, key: str) -> dict:
+        try:
+            return read_json_checked(self._meta_path(key), {}) or {}
+        except StoreError:  # unreadable: the MLflow run is found again by its sdo.run_key tag
+            return {}
+
     def _meta(self, key: str) -> dict:
-        return (read_json(self._meta_path(key), {}) or {}).get(self.uri, {})
+        m = self._all_meta(key).get(self.uri, {})
+        return m if isinstance(m, dict) else {}
 
     def _save_meta(self, key: str, m: dict) -> None:
-        allm = read_json(self._meta_path(key), {}) or {}
+        allm = self._all_meta(key)
         allm[self.uri] = m
         atomic_write_json(self._meta_path(key), allm)
 
@@ -234,7 +285,14 @@ class Tracker:
         for sp in plan.stages.values():
             for r in sp.runs:
                 if r.key and self.store.run(r.key).exists():
-                    self.sync_run(r)
+                    if r.redo:  # corrupt or stale: synced once it is redone
+                        self.skipped.append(f"{r.key}: {r.note}")
+                        continue
+                    try:
+                        self.sync_run(r)
+                    except StoreError as e:  # an unreadable run file: named, the others still synced
+                        self.skipped.append(str(e))
+                        continue
                     n += 1
             if sp.status in ("done", "frozen", "failed") and any(
                     r.key and self.store.run(r.key).exists() for r in sp.runs):
