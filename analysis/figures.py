@@ -143,28 +143,46 @@ def fig_validation_candidates(runs: pd.DataFrame, lock: dict | None = None, *, m
 
 
 # ------------------------------------------------------------------------------------------ Fig. 4
-def fig_spearman(spearman: pd.DataFrame) -> Figure:
-    """Fig. 4: Spearman rho of E_SDO, E_lat and E_ref with composite future error vs horizon, CI bands."""
-    _require(spearman, ["horizon", "energy", "rho"], "Fig. 4 (spearman table)")
-    fig, (ax,) = _new_figure(6.0, 4.2)
+def _spearman_panel(ax, spearman: pd.DataFrame, title: str, *, linestyle="-", label_suffix="", legend_ci=True):
     energies = list(dict.fromkeys(spearman["energy"]))
     order = [e for e in ENERGY_COLORS if e in energies] + [e for e in energies if e not in ENERGY_COLORS]
     for i, e in enumerate(order):
         g = spearman[spearman["energy"] == e].sort_values("horizon")
         h = g["horizon"].to_numpy(float)
         color = ENERGY_COLORS.get(e, _color(e, i))
-        ax.plot(h, g["rho"].to_numpy(float), marker="o", color=color, label=ENERGY_LABELS.get(e, e))
+        ax.plot(h, g["rho"].to_numpy(float), marker="o", color=color, ls=linestyle,
+                label=ENERGY_LABELS.get(e, e) + label_suffix)
         if {"ci_low", "ci_high"} <= set(g.columns) and g[["ci_low", "ci_high"]].notna().all().all():
-            ax.fill_between(h, g["ci_low"].to_numpy(float), g["ci_high"].to_numpy(float), color=color, alpha=0.18,
-                            label="shaded: 95% CI" if i == 0 else None)
-    hs = sorted(spearman["horizon"].unique())
-    ax.set_xticks(hs)
+            ax.fill_between(h, g["ci_low"].to_numpy(float), g["ci_high"].to_numpy(float), color=color, alpha=0.15,
+                            label="shaded: 95% CI" if (i == 0 and legend_ci) else None)
+    ax.set_xticks(sorted(spearman["horizon"].unique()))
     ax.axhline(0.0, color="black", lw=0.7)
     ax.set_xlabel("prediction horizon (steps)")
     ax.set_ylabel("Spearman ρ with composite error")
-    ax.set_title("Fig. 4  Energy vs future prediction error")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
+
+
+def fig_spearman(spearman: pd.DataFrame, within: pd.DataFrame | None = None) -> Figure:
+    """Fig. 4: Spearman rho of E_SDO, E_lat and E_ref with composite future error vs horizon, CI bands;
+    with ``within`` (a ``clip`` column), a second panel per clip (line style per clip)."""
+    _require(spearman, ["horizon", "energy", "rho"], "Fig. 4 (spearman table)")
+    if within is None or len(within) == 0:
+        fig, (ax,) = _new_figure(6.0, 4.2)
+        _spearman_panel(ax, spearman, "Fig. 4  Energy vs future prediction error")
+        return fig
+    _require(within, ["clip", "horizon", "energy", "rho"], "Fig. 4 (within-clip table)")
+    fig, (a1, a2) = _new_figure(11.0, 4.2, ncols=2)
+    _spearman_panel(a1, spearman, "Fig. 4  pooled over validation clips")
+    styles = ["-", "--", ":", "-."]
+    for i, clip in enumerate(dict.fromkeys(within["clip"])):
+        _spearman_panel(a2, within[within["clip"] == clip], "within each validation clip",
+                        linestyle=styles[i % len(styles)], label_suffix=f" ({clip})", legend_ci=i == 0)
+    ymin = min(a1.get_ylim()[0], a2.get_ylim()[0])
+    ymax = max(a1.get_ylim()[1], a2.get_ylim()[1])
+    a1.set_ylim(ymin, ymax)
+    a2.set_ylim(ymin, ymax)
     return fig
 
 

@@ -60,6 +60,11 @@ class StudyTables:
     lock:     the locked parameter values {beta, lambda_ref, tau_energy, tau_distance} or None
     roles:    role, clips, windows (Table 3)
     settings: {"ppo": {...}, "sdo": {...}} as run (Table 4)
+    spearman_within: clip, horizon, energy, rho, ci_low, ci_high, n (Fig. 4's within-clip panel)
+    forecast: model, split, horizon, forecast, mse (forecast baselines, issue 18)
+    prior_sanity: model, reference, role, tau_distance, median_d_prior, median_d_hold_last,
+              mean_agreement_perfect_tracker
+    prior_warnings: one line per prior that fails the sanity goal
     """
 
     runs: pd.DataFrame | None = None
@@ -68,6 +73,10 @@ class StudyTables:
     lock: dict | None = None
     roles: pd.DataFrame | None = None
     settings: dict | None = None
+    spearman_within: pd.DataFrame | None = None
+    forecast: pd.DataFrame | None = None
+    prior_sanity: pd.DataFrame | None = None
+    prior_warnings: list | None = None
 
     @classmethod
     def from_dir(cls, path: str | os.PathLike) -> "StudyTables":
@@ -97,7 +106,9 @@ class StudyTables:
                 raise ValueError(f"{f}: invalid JSON: {e}") from None
 
         return cls(runs=csv("runs.csv"), curves=csv("curves.csv"), spearman=csv("spearman.csv"),
-                   lock=js("lock.json"), roles=csv("roles.csv"), settings=js("settings.json"))
+                   lock=js("lock.json"), roles=csv("roles.csv"), settings=js("settings.json"),
+                   spearman_within=csv("spearman_within.csv"), forecast=csv("forecast_baselines.csv"),
+                   prior_sanity=csv("prior_sanity.csv"), prior_warnings=js("prior_warnings.json"))
 
 
 @dataclass(frozen=True)
@@ -349,12 +360,43 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
             missing.append(f"spearman: missing column(s) {need}; Fig. 4 not built")
         else:
             sp_in = canonical_order(sp.copy())
+            wi = tables.spearman_within
+            wi_in = canonical_order(wi.copy()) if wi is not None and len(wi) and "clip" in wi.columns else None
             artifacts.append(_figure_artifact(
                 "fig4_spearman", "Fig. 4 — energy vs prediction error",
                 "Spearman correlation of E_SDO, E_lat and E_ref with composite future-state error by "
-                "horizon; bands are bootstrap 95% CIs.", (sp_in,), lambda: F.fig_spearman(sp_in)))
-            artifacts.append(_table_artifact("table_spearman", "Spearman table", "", sp_in,
+                "horizon, pooled over the validation clips"
+                + (" (left) and within each clip (right)" if wi_in is not None else "")
+                + "; bands are block-bootstrap 95% CIs.", (sp_in, wi_in), lambda: F.fig_spearman(sp_in, wi_in)))
+            artifacts.append(_table_artifact("table_spearman", "Spearman table (pooled)", "", sp_in,
                                              {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
+            if wi_in is not None:
+                artifacts.append(_table_artifact("table_spearman_within", "Spearman table (within clip)", "", wi_in,
+                                                 {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
+
+    # ---- forecast baselines and prior sanity (issue 18)
+    fc = tables.forecast
+    if fc is None or len(fc) == 0:
+        missing.append("forecast_baselines: no forecast-baseline table recorded")
+    else:
+        artifacts.append(_table_artifact(
+            "table_forecast_baselines", "Forecast baselines",
+            "MSE (normalised state, pretraining statistics) of the predictor's refined and coarse futures and "
+            "of hold-last, constant-velocity and ridge forecasts, on never-seen clips and held-out blocks.",
+            T.table_forecast(fc), {"refined": ".4g", "coarse": ".4g", "hold_last": ".4g",
+                                   "constant_velocity": ".4g", "linear": ".4g"}))
+    ps = tables.prior_sanity
+    if ps is None or len(ps) == 0:
+        missing.append("prior_sanity: no prior-sanity table recorded")
+    else:
+        artifacts.append(_table_artifact(
+            "table_prior_sanity", "Prior sanity",
+            "d_state (Eqs. 15-18) of a perfect tracker (the reference frame) to the prior's target vs to the "
+            "previous reference frame (hold-last), and a perfect tracker's mean agreement (Eq. 19).",
+            canonical_order(ps.copy()), {"median_d_prior": ".4g", "median_d_hold_last": ".4g",
+                                         "mean_agreement_perfect_tracker": ".3f"}))
+    for w in tables.prior_warnings or []:
+        missing.append(f"WARNING: {w}")
 
     # ---- Fig. 5: diagnostic
     diag = _check_stage(runs, "diagnostic", missing)

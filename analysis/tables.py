@@ -206,3 +206,17 @@ def table_zero_action(runs: pd.DataFrame, decimals: int = 3) -> pd.DataFrame:
     num = ["eval_return", "zero_action_return", "return_ratio", "eval_episode_length", "zero_action_episode_length"]
     out[num] = out[num].astype(float).round(decimals)
     return out
+
+
+def table_forecast(fc: pd.DataFrame) -> pd.DataFrame:
+    """Forecast baselines wide: one row per (model, split, horizon), one MSE column per forecast."""
+    need = {"model", "split", "horizon", "forecast", "mse"}
+    if not need <= set(fc.columns):
+        raise ValueError(f"forecast_baselines: missing column(s) {sorted(need - set(fc.columns))}")
+    if "part" in fc.columns:
+        fc = fc[fc["part"] == "all"]
+    wide = fc.pivot_table(index=["model", "split", "horizon"], columns="forecast", values="mse", aggfunc="first")
+    order = [c for c in ("refined", "coarse", "hold_last", "constant_velocity", "linear") if c in wide.columns]
+    wide = wide[order].reset_index()
+    wide.columns.name = None
+    return wide.sort_values(["model", "split", "horizon"]).reset_index(drop=True)

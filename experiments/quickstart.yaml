@@ -13,10 +13,9 @@ stages:
                    deepmimic/dance_b, deepmimic/getup_facedown, deepmimic/getup_faceup, deepmimic/jump,
                    deepmimic/kick, deepmimic/punch, deepmimic/roll, deepmimic/spin, deepmimic/spinkick,
                    "walker/*"]
-        calibration: ["walker/*"]
-        validation: [deepmimic/walk, deepmimic/run]
+        calibration: [deepmimic/walk]
+        validation: [deepmimic/run]
         formal: [walk_turn]
-        allow_overlap: [[pretrain, calibration]]
 
   - kind: pretrain
     name: predictor

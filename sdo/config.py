@@ -93,6 +93,23 @@ class PredictorConfig(Strict):
     # express each window relative to its last history frame's root x, y (translation invariance in
     # the ground plane; see sdo.model.windows.anchor_windows). The predicted target gets it added back.
     anchor_xy: bool = True
+    # issue 18: predict the future *relative to the last history frame* (coarse head and refiner both
+    # work on the residual, so a zero head is "hold the last frame"; sdo/model/transformer.py) and feed
+    # the model windows in the last history frame's heading frame (yaw removed: sdo.model.windows).
+    # Off by default so that stored predictors keep their identities; the study specs turn them on.
+    residual: bool = False
+    heading_invariant: bool = False
+
+    @model_serializer(mode="wrap")
+    def _identity_stable(self, handler):
+        # fields added after predictors were stored stay out of the dump while at their defaults, so a
+        # stored bundle's config fingerprint and every stored run's key stay what they were
+        out = handler(self)
+        if isinstance(out, dict):
+            for k in ("residual", "heading_invariant"):
+                if out.get(k) is False:
+                    out.pop(k, None)
+        return out
 
 
 class PredictorTrainConfig(Strict):
@@ -126,6 +143,30 @@ class CalibrationConfig(Strict):
     # Units: metres / radians for qpos, m/s / rad/s for qvel. 0 disables the floor.
     scale_floor_q: float = 0.05
     scale_floor_qd: float = 0.5
+    # issue 18: prior sanity (sdo.prior.sanity): a perfect tracker's mean agreement exp(-d/tau) is
+    # reported at these tau_distance values, and a prior that fails the goal on a formal reference
+    # (median d_state above hold-last's, or agreement below sanity_min_agreement at sanity_goal_tau)
+    # gets a warning in the stage's results and the report
+    sanity_tau_distance: list[float] = Field(default_factory=lambda: [0.5, 4.0, 16.0])
+    sanity_goal_tau: float = 0.5
+    sanity_min_agreement: float = 0.9
+    # ridge penalty of the linear forecast baseline (sdo.model.forecast), in the normalised state
+    forecast_ridge_alpha: float = 1.0
+    # block length (windows) of the block bootstrap of the within-clip / pooled Spearman table;
+    # 0 = the horizon M (n_fut): windows further apart than M share no future frame
+    bootstrap_block: int = 0
+
+    @model_serializer(mode="wrap")
+    def _identity_stable(self, handler):
+        # fields added by issue 18 stay out of the dump while at their defaults (stored run keys stay)
+        out = handler(self)
+        if isinstance(out, dict):
+            defaults = {"sanity_tau_distance": [0.5, 4.0, 16.0], "sanity_goal_tau": 0.5,
+                        "sanity_min_agreement": 0.9, "forecast_ridge_alpha": 1.0, "bootstrap_block": 0}
+            for k, v in defaults.items():
+                if out.get(k) == v:
+                    out.pop(k, None)
+        return out
 
 
 # -------------------------------------------------------------------------------------------- control

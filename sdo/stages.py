@@ -84,7 +84,7 @@ def run_dataset(ctx: RunContext) -> dict:
 def run_pretrain(ctx: RunContext) -> dict:
     """Two-stage predictor pretraining (Eqs. 7-8) on the pretraining role's windows."""
     from sdo.model.train import PredictorBundle, param_count, train_predictor
-    from sdo.model.windows import (anchor_of, clip_groups, clip_states, make_windows, refine_split,
+    from sdo.model.windows import (anchor_of, clip_groups, clip_states, heading_of, make_windows, refine_split,
                                    split_windows, window_counts, window_state_stats)
 
     ds = load_dataset(ctx)
@@ -92,8 +92,9 @@ def run_pretrain(ctx: RunContext) -> dict:
     clips = ds.role("pretrain")
     states = [clip_states(t, t.name) for t in clips]
     anchor = anchor_of(mcfg)
-    mean, std = window_state_stats(states, mcfg.n_hist, mcfg.n_fut, anchor)
-    H, Y = make_windows(states, mcfg.n_hist, mcfg.n_fut, mean, std, anchor=anchor)
+    hnq = heading_of(mcfg, int(states[0].shape[1]))
+    mean, std = window_state_stats(states, mcfg.n_hist, mcfg.n_fut, anchor, hnq)
+    H, Y = make_windows(states, mcfg.n_hist, mcfg.n_fut, mean, std, anchor=anchor, heading_nq=hnq)
     counts = window_counts(states, mcfg.n_hist, mcfg.n_fut)
     groups = clip_groups([t.name for t in clips])  # a mirrored clip is split like its source
     tr, ho = split_windows(counts, tcfg.heldout_fraction, ctx.seed, mcfg.n_hist, mcfg.n_fut, groups)
@@ -115,6 +116,10 @@ def run_pretrain(ctx: RunContext) -> dict:
         raise Interrupted()
     bundle = PredictorBundle(mcfg, int(H.shape[2]), mean, std, params)
     ctx.write_artifact("predictor.msgpack", bundle.to_bytes())
+    # what the calibration stage needs to re-derive the held-out blocks (forecast baselines, issue 18)
+    ctx.write_artifact("split.json", json.dumps({"seed": int(ctx.seed), "heldout_fraction": float(tcfg.heldout_fraction),
+                                                 "clips": [t.name for t in clips], "n_hist": mcfg.n_hist,
+                                                 "n_fut": mcfg.n_fut}, sort_keys=True))
     out = {k: v for k, v in info.items() if isinstance(v, (int, float, bool, str)) or v is None}
     out.update(n_windows=int(len(H)), n_clips=len(clips), params=param_count(mcfg, int(H.shape[2])),
                predictor_params_sha256=bundle.params_sha256)
@@ -135,39 +140,77 @@ def control_references(ds, stage_role: str) -> list[str]:
 
 @register_stage("calibration")
 def run_calibration(ctx: RunContext) -> dict:
-    """Sec. 3.6 calibration, the trajectory-bound priors (Alg. 1) and the energy-error table (Sec. 4.5)."""
+    """Sec. 3.6 calibration, the trajectory-bound priors (Alg. 1), prior sanity, the forecast baselines
+    and the energy-error tables (Sec. 4.5, pooled and within clip)."""
+    import logging
+
     import pandas as pd
 
-    from sdo.model.windows import window_counts
-    from sdo.prior.analysis import energy_error_table
+    from sdo.model.forecast import forecast_summary, forecast_table, model_label
+    from sdo.model.windows import clip_groups, window_counts
+    from sdo.prior.analysis import energy_error_tables
     from sdo.prior.build import build_prior, save_prior
     from sdo.prior.calibrate import calibrate_dataset, save_calibration
+    from sdo.prior.sanity import (SANITY_COLUMNS, distribution_rows, perfect_tracker_distances, sanity_rows,
+                                  sanity_verdict)
 
     ds = load_dataset(ctx)
     bundle = load_bundle(ctx)
     ccfg = ctx.cfg.calibration
+    label = model_label(bundle.cfg, bundle.state_dim)
     cal = calibrate_dataset(ds, bundle, ccfg)
     shas = {}
     _write_file_artifact(ctx, "calibration.npz", lambda p: shas.setdefault("cal", save_calibration(cal, p)))
-    ctx.progress(1, 4)
-    # priors for every trajectory a control stage may track: validation clips and formal references
-    priors = {}
+    ctx.progress(1, 5)
+    # priors for every trajectory a control stage may track: validation clips and formal references,
+    # each with its sanity check (sdo.prior.sanity): the distance of a perfect tracker to the targets
+    priors, sanity, dist, warnings = {}, [], [], []
     for role in ("validation", "formal"):
         for name in ds.roles.get(role, ()):
             if name in priors:
                 continue
             pr = build_prior(ds.trajectories[name], ds.layout, bundle, cal, name=name)
             _write_file_artifact(ctx, prior_filename(name), lambda p, pr=pr: save_prior(pr, p))
+            _, d_prior, d_hold = perfect_tracker_distances(ds.trajectories[name], pr, ds.layout)
+            rows = sanity_rows(label, name, role, d_prior, d_hold, ccfg.sanity_tau_distance)
+            sanity += rows
+            dist += distribution_rows(label, name, role, d_prior, d_hold)
+            verdict = sanity_verdict(rows + sanity_rows(label, name, role, d_prior, d_hold, [ccfg.sanity_goal_tau]),
+                                     ccfg.sanity_goal_tau, ccfg.sanity_min_agreement)
+            if verdict and role == "formal":
+                warnings.append(verdict)
+                logging.getLogger("sdo").warning("calibration: %s", verdict)
             priors[name] = {"n_valid": int(pr.valid.sum()), "T": int(pr.T),
                             "mean_E_lat": float(np.mean(pr.E_lat[pr.valid])) if pr.valid.any() else None,
-                            "mean_E_ref": float(np.mean(pr.E_ref[pr.valid])) if pr.valid.any() else None}
-    ctx.progress(2, 4)
-    # energy-error analysis on the validation subset (Fig. 4); lambda_ref of the paper's Eq. 23 for E_SDO
+                            "mean_E_ref": float(np.mean(pr.E_ref[pr.valid])) if pr.valid.any() else None,
+                            "median_d_prior": float(np.median(d_prior)), "median_d_hold_last": float(np.median(d_hold)),
+                            "sanity_ok": verdict is None}
+    ctx.write_artifact("prior_sanity.csv", pd.DataFrame(sanity, columns=SANITY_COLUMNS).to_csv(index=False), log=True)
+    ctx.write_artifact("prior_sanity_dist.csv", pd.DataFrame(dist).to_csv(index=False))
+    ctx.progress(2, 5)
+    # energy-error analysis on the validation subset (Fig. 4), pooled and within each clip, block
+    # bootstrap; lambda_ref of the paper's Eq. 23 for E_SDO
     val = ds.role("validation")
-    table = energy_error_table(val, ds.layout, bundle, cal, 2.0, ccfg)
+    table, within = energy_error_tables(val, ds.layout, bundle, cal, 2.0, ccfg, names=list(ds.roles["validation"]))
     ctx.write_artifact("spearman.csv", table.to_csv(index=False), log=True)
-    unseen = unseen_clip_mse(val, bundle)
-    ctx.progress(3, 4)
+    ctx.write_artifact("spearman_within.csv", within.to_csv(index=False), log=True)
+    ctx.progress(3, 5)
+    # forecast baselines (issue 18): never-seen clips and the pretraining's held-out blocks
+    pre = ds.role("pretrain")
+    seen = set(clip_groups(list(ds.roles["pretrain"])))
+    unseen_names = [n for r in ("calibration", "validation") for n in ds.roles.get(r, ())
+                    if clip_groups([n])[0] not in seen]
+    unseen_names = list(dict.fromkeys(unseen_names))
+    split = _pretrain_split(ctx)
+    fc = forecast_table(pre, [ds.trajectories[n] for n in unseen_names], bundle, horizons=ccfg.horizons,
+                        nq=int(ds.layout.nq), quat_blocks=ds.layout.quat_blocks,
+                        heldout_fraction=split.get("heldout_fraction"), split_seed=split.get("seed"),
+                        groups=clip_groups(list(ds.roles["pretrain"])), alpha=ccfg.forecast_ridge_alpha, model=label)
+    whole = fc[fc["part"] == "all"][["model", "split", "horizon", "forecast", "mse"]]
+    ctx.write_artifact("forecast_baselines.csv", whole.to_csv(index=False), log=True)
+    ctx.write_artifact("forecast_baselines_parts.csv", fc.to_csv(index=False), log=True)
+    summary = forecast_summary(fc)
+    ctx.progress(4, 5)
     c = bundle.cfg
     rows = []
     for role in ("pretrain", "calibration", "validation", "formal"):
@@ -175,29 +218,32 @@ def run_calibration(ctx: RunContext) -> dict:
         rows.append({"role": role, "clips": " ".join(t.name for t in trajs),
                      "windows": int(sum(window_counts([t for t in trajs], c.n_hist, c.n_fut)))})
     ctx.write_artifact("roles.csv", pd.DataFrame(rows).to_csv(index=False))
-    ctx.progress(4, 4)
+    ctx.progress(5, 5)
+    unseen = {f"unseen_{r['forecast']}_mse_h{r['horizon']}": float(r["mse"])
+              for r in whole[whole["split"] == "unseen"].to_dict("records")}
     return {"n_windows": int(cal.n_windows), "lat_q50": float(cal.lat_q50), "lat_q95": float(cal.lat_q95),
             "ref_q50": float(cal.ref_q50), "ref_q95": float(cal.ref_q95), "priors": priors,
-            "calibration_sha256": shas["cal"], **unseen,
-            "spearman": json.loads(table.to_json(orient="records"))}
+            "calibration_sha256": shas["cal"], "model": label, "unseen_clips": unseen_names, **unseen,
+            "forecast_summary": summary, "prior_warnings": warnings,
+            "scale_floor_q": float(ccfg.scale_floor_q), "scale_floor_qd": float(ccfg.scale_floor_qd),
+            "prior_sanity": sanity,
+            "spearman": json.loads(table.to_json(orient="records")),
+            "spearman_within": json.loads(within.to_json(orient="records"))}
 
 
-def unseen_clip_mse(clips, bundle) -> dict:
-    """Coarse vs refined future MSE (normalised state, Eqs. 7-8) on all windows of clips the predictor
-    never saw (the validation clips): a test set that neither training stage used for early stopping."""
-    from sdo.model.train import predict_chunked
-    from sdo.model.windows import anchor_of, clip_states, make_windows
-
-    c = bundle.cfg
-    states = [clip_states(t, t.name) for t in clips]
-    H, Y = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std, anchor=anchor_of(c))
-    if len(H) == 0:
-        return {}
-    out = predict_chunked(bundle.params, c, H)
-    return {"unseen_windows": int(len(H)),
-            "unseen_coarse_mse": float(np.mean((out["coarse"] - Y) ** 2)),
-            "unseen_refined_mse": float(np.mean((out["refined"] - Y) ** 2)),
-            "unseen_hold_last_mse": float(np.mean((H[:, -1:, :] - Y) ** 2))}
+def _pretrain_split(ctx: RunContext) -> dict:
+    """The pretraining's held-out split settings: its split.json artifact, else its stored config."""
+    run = _one(ctx.inputs["predictor"])
+    p = run / "artifacts" / "split.json"
+    if p.is_file():
+        return json.loads(p.read_text())
+    c = run / "config.json"
+    if c.is_file():
+        cfg = json.loads(c.read_text())
+        train = (cfg.get("config") or cfg).get("train") or {}
+        if "heldout_fraction" in train and cfg.get("seed") is not None:
+            return {"seed": int(cfg["seed"]), "heldout_fraction": float(train["heldout_fraction"])}
+    return {}
 
 
 def prior_filename(name: str) -> str:

@@ -192,6 +192,11 @@ def test_cli_export_spec_and_errors(tmp_path, saved):
                     "      roles:\n        pretrain: ['walker/*']\n        calibration: ['walker/turn_left0']\n"
                     "        validation: ['deepmimic/walk']\n        allow_overlap: [[pretrain, calibration]]\n")
     out = tmp_path / "o.npz"
+    # calibration on a clip the formal walk_turn is composed from: refused, one line naming file and field
+    r = _cli("export", str(spec), "-o", str(out))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert f"{spec}: data.roles.calibration: clip 'turn_left0' is a source clip of the formal reference" in r.stderr
+    spec.write_text(spec.read_text().replace("[[pretrain, calibration]]", "[[pretrain, calibration], [calibration, formal]]"))
     r = _cli("export", str(spec), "-o", str(out))
     assert r.returncode == 0, r.stderr
     d = MotionDataset.load(out)

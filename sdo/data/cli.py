@@ -151,8 +151,15 @@ def cmd_export(args) -> int:
 
     if args.default == bool(args.spec):
         raise CLIError("export needs exactly one of SPEC or --default")
+    from sdo.data.dataset import DatasetError  # noqa: PLC0415
+
     cfg = default_dataset_config() if args.default else spec_dataset_config(args.spec)
-    ds = build_dataset(cfg)
+    try:
+        ds = build_dataset(cfg)
+    except DatasetError as exc:  # name the file and the field: "<spec>: data.roles.calibration: ..."
+        where = args.spec if args.spec else "--default"
+        msg = str(exc).strip().splitlines()[0]
+        raise CLIError(f"{where}: data.{msg}" if msg.startswith("roles") else f"{where}: {msg}") from None
     sha = ds.save(args.output)
     print(json.dumps({"path": str(args.output), "sha256": sha, "trajectories": len(ds.trajectories),
                       "roles": {k: len(v) for k, v in ds.roles.items()}}))

@@ -32,7 +32,7 @@ import numpy as np
 import optax
 
 from sdo.config import PredictorConfig, PredictorTrainConfig
-from sdo.model.refiner import RefineNet, init_refiner, refine, refine_loss
+from sdo.model.refiner import RefineNet, init_refiner, refine_future, refine_loss
 from sdo.model.transformer import CoarsePredictor, check_config, coarse_loss, init_coarse
 
 EVAL_TRAIN_MAX = 2048
@@ -47,7 +47,7 @@ def _predict_fn(cfg: PredictorConfig, D: int):
 
     def f(params, H):
         C, z = coarse_net.apply({"params": params["coarse"]}, H)
-        X = refine(ref_net, params["refine"], C, z, cfg.refine_steps)
+        X = refine_future(ref_net, params["refine"], C, z, H, cfg)
         return {"z": z, "coarse": C, "refined": X}
 
     return jax.jit(f)
@@ -187,7 +187,7 @@ def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
     def l2(pr, pc, H, Y):
         C, z = coarse_net.apply({"params": pc}, H)
         C, z = jax.lax.stop_gradient(C), jax.lax.stop_gradient(z)
-        return refine_loss(refine(ref_net, pr, C, z, cfg.refine_steps), Y)
+        return refine_loss(refine_future(ref_net, pr, C, z, H, cfg), Y)
 
     @jax.jit
     def step1(p, o, H, Y):
@@ -205,7 +205,7 @@ def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
     def sse(pc, pr, H, Y, w):
         """Per-chunk weighted sums of squared error of coarse and refined futures."""
         C, z = coarse_net.apply({"params": pc}, H)
-        X = refine(ref_net, pr, C, z, cfg.refine_steps)
+        X = refine_future(ref_net, pr, C, z, H, cfg)
         per_c = jnp.mean((C - Y) ** 2, axis=(1, 2))
         per_r = jnp.mean((X - Y) ** 2, axis=(1, 2))
         return jnp.sum(per_c * w), jnp.sum(per_r * w)

@@ -13,6 +13,10 @@ Architecture (sizes from ``PredictorConfig``; Table 1 by default):
 * coarse future: a residual MLP ``h = q + Dense(d_model)(GELU(Dense(ff_dim)(LN(q))))`` and a
   ``d_model -> D`` projection, giving ``C`` (n_fut, D) per history.
 
+With ``PredictorConfig.residual`` (issue 18) the projection is a zero-initialised *correction* to the
+last history frame, ``C = H[:, -1] + Dense(h)``: a head that outputs zero is exactly "hold the last
+frame", and training starts from that forecast instead of from a random one.
+
 The coarse loss is Eq. 7, :func:`coarse_loss`. Dropout is not part of Table 1; a non-zero
 ``PredictorConfig.dropout`` is refused rather than silently ignored.
 """
@@ -47,6 +51,9 @@ def sinusoidal_of(pos: jnp.ndarray, dim: int, max_period: float = 10000.0) -> jn
 def check_config(cfg: PredictorConfig) -> None:
     if cfg.dropout != 0.0:
         raise ValueError(f"PredictorConfig.dropout={cfg.dropout}: Table 1's predictor has no dropout; only 0.0 is supported")
+    if cfg.heading_invariant and not cfg.anchor_xy:
+        raise ValueError("PredictorConfig: heading_invariant needs anchor_xy (the heading frame turns about "
+                         "the last history frame's root)")
     if cfg.d_model % cfg.heads:
         raise ValueError(f"PredictorConfig: d_model={cfg.d_model} is not divisible by heads={cfg.heads}")
     for f in ("n_hist", "n_fut", "d_model", "heads", "ff_dim", "latent_dim", "latent_hidden",
@@ -114,7 +121,11 @@ class CoarsePredictor(nn.Module):
             q = DecoderLayer(c.d_model, c.heads, c.ff_dim, name=f"dec_{i}")(q, memory)
         q = nn.LayerNorm(name="dec_norm")(q)
         h = q + FeedForward(c.d_model, c.ff_dim, name="out_mlp")(nn.LayerNorm(name="out_mlp_norm")(q))
-        C = nn.Dense(self.state_dim, name="out_proj")(h)
+        if c.residual:
+            zero = nn.initializers.zeros
+            C = H[:, -1:, :] + nn.Dense(self.state_dim, name="out_proj", kernel_init=zero, bias_init=zero)(h)
+        else:
+            C = nn.Dense(self.state_dim, name="out_proj")(h)
         return C, z
 
 

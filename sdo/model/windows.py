@@ -79,13 +79,16 @@ def make_windows(
     std=None,
     dtype=np.float32,
     anchor: Sequence[int] | None = None,
+    heading_nq: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """History ``H`` (B, n_hist, D) and future ``Y`` (B, n_fut, D) windows of every clip, clip by clip.
 
     Windows appear in clip order, anchors ascending within a clip. With ``anchor`` (state indices,
     e.g. the root's ground-plane x, y), every window is first expressed relative to its last history
     frame in those dimensions (:func:`anchor_windows`). With ``mean``/``std`` the windows are then
-    normalised (:func:`normalise`); both or neither must be given.
+    normalised (:func:`normalise`); both or neither must be given. With ``heading_nq`` (the state's
+    nq) the anchored windows are also rotated into their last history frame's heading frame
+    (:func:`heading_windows`) before normalisation.
     """
     if n_hist < 1 or n_fut < 1:
         raise ValueError(f"make_windows: n_hist={n_hist} and n_fut={n_fut} must be >= 1")
@@ -103,6 +106,8 @@ def make_windows(
         Y = x[anchors[:, None] + np.arange(n_fut)[None, :]]
         if anchor is not None:
             H, Y, _ = anchor_windows(H, Y, anchor)
+        if heading_nq is not None:
+            H, Y, _ = heading_windows(H, Y, heading_nq)
         if mean is not None:
             H, Y = normalise(H, mean, std), normalise(Y, mean, std)
         Hs.append(H)
@@ -198,13 +203,14 @@ def anchor_windows(H, Y, anchor: Sequence[int]):
 
 
 def window_state_stats(clips: Sequence[Any], n_hist: int, n_fut: int,
-                       anchor: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                       anchor: Sequence[int] | None = None,
+                       heading_nq: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std (floored at STD_FLOOR) over every frame of every (anchored) window of ``clips``:
     the model-input normalisation when windows are anchored (otherwise equal to :func:`state_stats`
     up to the weighting of frames)."""
-    if anchor is None:
+    if anchor is None and heading_nq is None:
         return state_stats(clips)
-    H, Y = make_windows(clips, n_hist, n_fut, dtype=np.float64, anchor=anchor)
+    H, Y = make_windows(clips, n_hist, n_fut, dtype=np.float64, anchor=anchor, heading_nq=heading_nq)
     if len(H) == 0:
         return state_stats(clips)
     x = np.concatenate([H.reshape(-1, H.shape[2]), Y.reshape(-1, Y.shape[2])])
@@ -214,3 +220,66 @@ def window_state_stats(clips: Sequence[Any], n_hist: int, n_fut: int,
 def anchor_of(cfg: Any) -> tuple[int, int] | None:
     """The anchored dimensions of a ``PredictorConfig`` (root x, y) or None."""
     return (0, 1) if getattr(cfg, "anchor_xy", False) else None
+
+
+# ------------------------------------------------------------------------------ heading frame
+# The humanoid's state (sdo.data.dataset.Trajectory): qpos = root position (3, z-up), root quaternion
+# (w, x, y, z), hinges; qvel = root linear velocity (3, world frame), root angular velocity (3, body
+# frame), hinge velocities. So nv = nq - 1 and D = nq + nv = 2 nq - 1.
+def nq_of_state_dim(D: int) -> int:
+    """qpos width of a free-root + hinges state of dimension ``D`` (D = 2 nq - 1)."""
+    if D % 2 != 1 or D < 13:
+        raise ValueError(f"heading frame: state dimension {D} is not a free root + hinges state (2 nq - 1)")
+    return (D + 1) // 2
+
+
+def yaw_of(quat_wxyz) -> np.ndarray:
+    """Heading: yaw of the body's forward (X) axis projected on the floor (radians), quaternion (..., 4)."""
+    q = np.asarray(quat_wxyz, np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.arctan2(2.0 * (x * y + w * z), w * w + x * x - y * y - z * z)
+
+
+def _quat_mul(a, b):
+    aw, ax, ay, az = (a[..., i] for i in range(4))
+    bw, bx, by, bz = (b[..., i] for i in range(4))
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def rotate_yaw(X, psi, nq: int) -> np.ndarray:
+    """States ``X`` (B, T, D) rotated by ``psi`` (B,) about the vertical axis through the origin:
+    root x, y, root quaternion (left-multiplied by the yaw quaternion) and root linear velocity x, y;
+    the root angular velocity is in the body frame and the hinges are local, so they do not change."""
+    X = np.array(X, dtype=np.float64, copy=True)
+    psi = np.asarray(psi, np.float64)[:, None]
+    c, s = np.cos(psi), np.sin(psi)
+    for i, j in ((0, 1), (nq, nq + 1)):
+        a, b = X[..., i].copy(), X[..., j].copy()
+        X[..., i], X[..., j] = c * a - s * b, s * a + c * b
+    qz = np.stack([np.cos(psi / 2), np.zeros_like(psi), np.zeros_like(psi), np.sin(psi / 2)], axis=-1)
+    X[..., 3:7] = _quat_mul(qz, X[..., 3:7])
+    return X
+
+
+def heading_windows(H, Y, nq: int):
+    """Express (anchored) windows in the heading frame of their last history frame: everything rotated
+    by ``-psi``, ``psi`` the yaw of the last history frame's root (so that frame faces +x). A walk
+    towards any direction is then the same input. Returns ``(H, Y, psi)``; undo with
+    ``rotate_yaw(X, psi, nq)`` (up to the sign of the root quaternion)."""
+    H = np.asarray(H, np.float64)
+    psi = yaw_of(H[:, -1, 3:7])
+    Hc = rotate_yaw(H, -psi, nq)
+    Yc = None if Y is None else rotate_yaw(Y, -psi, nq)
+    # q and -q are one rotation: give every window the sign whose last history quaternion has w >= 0,
+    # so that one motion is one input whatever its heading (the un-rotated forecast may differ in sign)
+    sign = np.where(Hc[:, -1, 3] < 0, -1.0, 1.0)[:, None, None]
+    Hc[..., 3:7] *= sign
+    if Yc is not None:
+        Yc[..., 3:7] *= sign
+    return Hc, Yc, psi
+
+
+def heading_of(cfg: Any, state_dim: int) -> int | None:
+    """nq when a ``PredictorConfig`` asks for heading-invariant windows, else None."""
+    return nq_of_state_dim(state_dim) if getattr(cfg, "heading_invariant", False) else None

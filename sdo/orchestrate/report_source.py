@@ -142,19 +142,23 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
         raise ValueError(str(e)) from None
     plan = _plan_for_store(study, rs)
     rows, curves, extra = _run_rows(plan, rs)
-    spearman = roles = None
+    cal_tables: dict = {}
     cal = extra["calibration"]
-    if cal is not None:
-        for name in ("spearman.csv", "roles.csv"):
-            p = cal.artifacts_dir / name
+    if cal is not None:  # the calibration stage's tables (issue 18 added the last three and the warnings)
+        for name in ("spearman", "roles", "spearman_within", "forecast_baselines", "prior_sanity"):
+            p = cal.artifacts_dir / f"{name}.csv"
             if p.is_file():
-                df = pd.read_csv(p)
-                spearman = df if name == "spearman.csv" else spearman
-                roles = df if name == "roles.csv" else roles
+                cal_tables[name] = pd.read_csv(p)
+        res = cal.path / "results.json"
+        if res.is_file():
+            cal_tables["prior_warnings"] = list(json.loads(res.read_text()).get("prior_warnings") or [])
     tables = StudyTables(
         runs=pd.DataFrame(rows) if rows else None,
         curves=pd.DataFrame(curves) if curves else None,
-        spearman=spearman, lock=_lock(plan), roles=roles, settings=_settings(plan, rs))
+        spearman=cal_tables.get("spearman"), lock=_lock(plan), roles=cal_tables.get("roles"),
+        settings=_settings(plan, rs), spearman_within=cal_tables.get("spearman_within"),
+        forecast=cal_tables.get("forecast_baselines"), prior_sanity=cal_tables.get("prior_sanity"),
+        prior_warnings=cal_tables.get("prior_warnings"))
     provenance = {
         "study": study.name, "spec": str(spec_path), "spec_hash": study.spec_hash(),
         "code_version": plan.code_version, "git_sha": git_sha(), "packages": _versions(),

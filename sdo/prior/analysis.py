@@ -28,8 +28,9 @@ from scipy.stats import rankdata
 
 from sdo import energy
 from sdo.config import CalibrationConfig
-from sdo.model.train import PredictorBundle, predict_chunked
-from sdo.model.windows import anchor_of, clip_states, denormalise, make_windows
+from sdo.model.forecast import eval_windows, predictor_forecast
+from sdo.model.train import PredictorBundle
+from sdo.model.windows import clip_states
 from sdo.prior.calibrate import Calibration
 
 COLUMNS = ["horizon", "energy", "rho", "ci_low", "ci_high", "n"]
@@ -67,13 +68,41 @@ def _spearman_rows(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return np.where(den > 0, np.sum(rx * ry, axis=-1) / np.where(den > 0, den, 1.0), np.nan)
 
 
+def block_bootstrap_indices(groups, n_boot: int, block: int, seed: int) -> np.ndarray:
+    """Moving-block bootstrap resamples (n_boot, n) of windows labelled by clip ``groups`` (n,).
+
+    Neighbouring windows of a clip share history and future frames, so resampling single windows
+    treats serially correlated windows as independent and gives too-narrow intervals. Here each clip's
+    windows (in their order) are resampled separately, by concatenating ``ceil(n_c / block)`` blocks of
+    ``block`` consecutive windows with uniformly drawn starts, cut to the clip's ``n_c`` (a clip shorter
+    than a block is one block): the resample keeps every clip's share and the within-block dependence.
+    ``block = 1`` is the ordinary per-window bootstrap stratified by clip.
+    """
+    groups = np.asarray(groups)
+    if block < 1:
+        raise ValueError(f"block_bootstrap_indices: block must be >= 1, got {block}")
+    rng = np.random.default_rng(seed)
+    cols = []
+    for g in list(dict.fromkeys(groups.tolist())):
+        idx = np.flatnonzero(groups == g)
+        n = len(idx)
+        b = min(block, n)
+        k = int(np.ceil(n / b))
+        starts = rng.integers(0, n - b + 1, size=(n_boot, k))
+        pos = (starts[:, :, None] + np.arange(b)[None, None, :]).reshape(n_boot, -1)[:, :n]
+        cols.append(idx[pos])
+    return np.concatenate(cols, axis=1)
+
+
 def spearman_table(
     energies: Mapping[str, np.ndarray], errors: Mapping[int, np.ndarray], n_boot: int = 1000, seed: int = 0,
-    level: float = 0.95, chunk: int = 100,
+    level: float = 0.95, chunk: int = 100, groups=None, block: int = 1,
 ) -> pd.DataFrame:
     """Spearman rho of every energy against the error at every horizon, with bootstrap CIs.
 
     ``energies``: name -> (n,) per-window energy; ``errors``: horizon -> (n,) per-window error.
+    Without ``groups`` the CI resamples windows independently; with ``groups`` (clip label per window,
+    windows in clip order) it is the block bootstrap of :func:`block_bootstrap_indices` with ``block``.
     Returns a DataFrame with columns ``horizon, energy, rho, ci_low, ci_high, n``.
     """
     ns = {len(np.asarray(v)) for v in list(energies.values()) + list(errors.values())}
@@ -84,7 +113,12 @@ def spearman_table(
         raise ValueError(f"spearman_table: need at least 3 windows, got {n}")
     if n_boot < 1:
         raise ValueError(f"spearman_table: n_boot must be >= 1, got {n_boot}")
-    idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
+    if groups is None:
+        idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
+    else:
+        if len(groups) != n:
+            raise ValueError(f"spearman_table: {len(groups)} group labels for {n} windows")
+        idx = block_bootstrap_indices(groups, n_boot, block, seed)
     rows = []
     for h in sorted(errors):
         err = np.asarray(errors[h], np.float64)
@@ -110,13 +144,12 @@ def window_energies_and_errors(
     if bad:
         raise ValueError(f"energy-error analysis: horizons {bad} outside 1..{c.n_fut}")
     states = [clip_states(x, f"validation clip {i}") for i, x in enumerate(clips)]
-    H, Y = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std, anchor=anchor_of(c))
+    H, Y_phys, off = eval_windows(states, c.n_hist, c.n_fut)
     if len(H) < 3:
         raise ValueError(f"energy-error analysis: validation clips give {len(H)} windows; need at least 3")
-    _, Y_phys = make_windows(states, c.n_hist, c.n_fut, dtype=np.float64, anchor=anchor_of(c))
-    out = predict_chunked(bundle.params, c, H)
+    out = predictor_forecast(bundle, H, off)
     e_lat = np.asarray(calib.E_lat(out["z"].astype(np.float64)))
-    e_ref = np.asarray(calib.E_ref(out["refined"].astype(np.float64), out["coarse"].astype(np.float64)))
+    e_ref = np.asarray(calib.E_ref(out["refined_n"].astype(np.float64), out["coarse_n"].astype(np.float64)))
     energies = {"E_SDO": np.asarray(energy.joint_energy(e_lat, e_ref, lambda_ref)), "E_lat": e_lat, "E_ref": e_ref}
     nq = int(layout.nq)
     s_q, s_qd = calib.state_std[:nq], calib.state_std[nq:]
@@ -126,9 +159,47 @@ def window_energies_and_errors(
         pos_idx = [i for i in range(nq) if i not in qb]
     errors = {}
     for h in horizons:
-        pred = denormalise(out["refined"][:, h - 1, :].astype(np.float64), bundle.state_mean, bundle.state_std)
+        pred = out["refined"][:, h - 1, :]
         errors[int(h)] = composite_error(pred, Y_phys[:, h - 1, :], nq, layout.quat_blocks, pos_idx, s_q, s_qd)
     return energies, errors
+
+
+def window_clip_labels(clips: Sequence[Any], n_hist: int, n_fut: int, names: Sequence[str] | None = None) -> np.ndarray:
+    """The clip name (or index) of every window of :func:`window_energies_and_errors`, in its order."""
+    from sdo.model.windows import window_counts  # noqa: PLC0415
+
+    names = list(names) if names is not None else [getattr(c, "name", str(i)) for i, c in enumerate(clips)]
+    counts = window_counts([clip_states(c) for c in clips], n_hist, n_fut)
+    return np.asarray([n for n, k in zip(names, counts) for _ in range(k)], dtype=object)
+
+
+def energy_error_tables(
+    clips: Sequence[Any], layout: Any, bundle: PredictorBundle, calib: Calibration, lambda_ref: float,
+    cfg: CalibrationConfig, names: Sequence[str] | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Sec. 4.5's table pooled over the validation clips *and* within each clip (issue 18).
+
+    Both use the block bootstrap (:func:`block_bootstrap_indices`, block ``cfg.bootstrap_block`` or the
+    horizon M when 0). Pooled rho mixes between-clip differences (a clip both harder and further from
+    the calibration statistics) with within-clip association; the per-clip rows separate them.
+    Returns ``(pooled, within)``: ``horizon, energy, rho, ci_low, ci_high, n`` and the same with ``clip``.
+    """
+    energies, errors = window_energies_and_errors(clips, layout, bundle, calib, lambda_ref, cfg.horizons)
+    labels = window_clip_labels(clips, bundle.cfg.n_hist, bundle.cfg.n_fut, names)
+    block = int(cfg.bootstrap_block) or int(bundle.cfg.n_fut)
+    pooled = spearman_table(energies, errors, cfg.bootstrap_resamples, cfg.bootstrap_seed, groups=labels,
+                            block=block)
+    parts = []
+    for clip in list(dict.fromkeys(labels.tolist())):
+        m = labels == clip
+        if m.sum() < 3:
+            continue
+        t = spearman_table({k: v[m] for k, v in energies.items()}, {h: v[m] for h, v in errors.items()},
+                           cfg.bootstrap_resamples, cfg.bootstrap_seed, groups=labels[m], block=block)
+        t.insert(0, "clip", clip)
+        parts.append(t)
+    within = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=["clip"] + COLUMNS)
+    return pooled, within
 
 
 def energy_error_table(

@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from sdo.model.train import PredictorBundle, predict_chunked
-from sdo.model.windows import anchor_of, anchor_windows, clip_states, denormalise, normalise
+from sdo.model.forecast import EVAL_ANCHOR, predictor_forecast, world_histories
+from sdo.model.train import PredictorBundle
+from sdo.model.windows import clip_states
 from sdo.prior.artifacts import ArtifactError, read_npz, write_npz
 from sdo.prior.calibrate import Calibration
 
@@ -81,20 +82,14 @@ def build_prior(reference: Any, layout: Any, bundle: PredictorBundle, calib: Cal
     E_lat, E_ref = np.zeros(T), np.zeros(T)
     valid = np.zeros(T, bool)
     if T > N:
-        ts = np.arange(N, T)
-        H = x[ts[:, None] + np.arange(-N, 0)[None, :]]  # only states t-N..t-1
-        anchor = anchor_of(bundle.cfg)
-        if anchor is not None:
-            H, _, off = anchor_windows(H, None, anchor)
-        H = normalise(H, bundle.state_mean, bundle.state_std).astype(np.float32)
-        out = predict_chunked(bundle.params, bundle.cfg, H)
-        first = denormalise(out["refined"][:, 0, :].astype(np.float64), bundle.state_mean, bundle.state_std)
-        if anchor is not None:
-            first[:, list(anchor)] += off  # back to the reference's ground-plane frame
+        ts, H, off = world_histories(x, N)  # only states t-N..t-1, root x, y relative to t-1
+        out = predictor_forecast(bundle, H, off)
+        first = out["refined"][:, 0, :].copy()
+        first[:, list(EVAL_ANCHOR)] += off  # back to the reference's ground-plane frame
         for blk in qb:
             first[:, blk] /= np.linalg.norm(first[:, blk], axis=1, keepdims=True)
         el = np.asarray(calib.E_lat(out["z"].astype(np.float64)))
-        er = np.asarray(calib.E_ref(out["refined"].astype(np.float64), out["coarse"].astype(np.float64)))
+        er = np.asarray(calib.E_ref(out["refined_n"].astype(np.float64), out["coarse_n"].astype(np.float64)))
         ok = np.all(np.isfinite(first), axis=1) & np.isfinite(el) & np.isfinite(er)
         target[ts], E_lat[ts], E_ref[ts], valid[ts] = first, el, er, ok
     target[~valid] = 0.0

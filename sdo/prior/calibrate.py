@@ -28,7 +28,8 @@ import numpy as np
 from sdo import energy
 from sdo.config import CalibrationConfig
 from sdo.model.train import PredictorBundle, predict_chunked
-from sdo.model.windows import anchor_of, clip_states, make_windows, state_stats
+from sdo.model.forecast import eval_windows, model_inputs
+from sdo.model.windows import clip_states, state_stats
 from sdo.prior.artifacts import ArtifactError, read_npz, write_npz
 
 KIND, FORMAT = "calibration", "sdo.calibration/1"
@@ -91,11 +92,11 @@ def calibrate(
     nq = _nq_of(clips[names[0]], D)
     std = np.concatenate([np.maximum(std[:nq], cfg.scale_floor_q), np.maximum(std[nq:], cfg.scale_floor_qd)])
     c = bundle.cfg
-    H, _ = make_windows(states, c.n_hist, c.n_fut, bundle.state_mean, bundle.state_std, anchor=anchor_of(c))
+    H, _, off = eval_windows(states, c.n_hist, c.n_fut)
     if len(H) < 2:
         raise ValueError(f"calibrate: calibration clips give {len(H)} windows; need at least 2 "
                          f"(each clip needs >= {c.n_hist + c.n_fut} frames)")
-    out = predict_chunked(bundle.params, c, H)
+    out = predict_chunked(bundle.params, c, model_inputs(H, bundle, off)[0])
     z = out["z"].astype(np.float64)
     if not np.all(np.isfinite(z)) or not np.all(np.isfinite(out["refined"])):
         raise ValueError("calibrate: the predictor produced non-finite outputs on calibration windows")
