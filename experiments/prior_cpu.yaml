@@ -27,7 +27,7 @@ stages:
                 latent_hidden: 64, refine_steps: 4, refine_blocks: 2, refine_hidden: 64, time_dim: 16,
                 residual: true, heading_invariant: true}
     train: &train {batch_size: 64, learning_rate: 1.0e-3, weight_decay: 1.0e-2, coarse_steps: 1500,
-                   refine_train_steps: 300, eval_every: 100, patience: 4, checkpoint_every: 500,
+                   refine_train_steps: 300, eval_every: 100, patience: 6, checkpoint_every: 500,
                    refine_learning_rate: 1.0e-4}
 
   - kind: pretrain

@@ -128,8 +128,9 @@ def model_inputs(H, bundle, off=None) -> tuple[np.ndarray, dict]:
         frame["off"] = np.asarray(off)
     if c.heading_invariant:
         nq = nq_of_state_dim(H.shape[2])
+        q_last = H[:, -1, 3:7].copy()
         H, _, psi = heading_windows(H, None, nq)
-        frame = {"psi": psi, "nq": nq}
+        frame = {"psi": psi, "nq": nq, "q_last": q_last}
     return normalise(H, bundle.state_mean, bundle.state_std).astype(np.float32), frame
 
 
@@ -138,6 +139,9 @@ def from_model_frame(X_norm, bundle, frame: dict) -> np.ndarray:
     X = denormalise(np.asarray(X_norm, np.float64), bundle.state_mean, bundle.state_std)
     if frame.get("psi") is not None:
         X = rotate_yaw(X, frame["psi"], frame["nq"])
+        # q ~ -q: give the forecast the sign of the history's last root quaternion (as in the data)
+        sign = np.where(np.sum(X[:, :, 3:7] * frame["q_last"][:, None, :], axis=-1) < 0, -1.0, 1.0)
+        X[:, :, 3:7] *= sign[..., None]
     if frame.get("off") is not None:
         X[:, :, list(EVAL_ANCHOR)] -= frame["off"][:, None, :]
     return X

@@ -99,18 +99,19 @@ def refine(net: RefineNet, params, C, z, steps: int):
     return x0
 
 
-def refine_future(net: RefineNet, params, C, z, H, cfg: PredictorConfig):
+def refine_future(net: RefineNet, params, C, z, H, cfg: PredictorConfig, scale=None):
     """The refined future ``X_hat`` of Eq. 8 from the coarse future ``C`` (B, M, D).
 
     Without ``cfg.residual`` this is :func:`refine` from ``x_S = C``. With it, the loop runs on the
-    residual future ``C - H[:, -1]`` (the same space the coarse head predicts in) and the last history
-    frame is added back: a refiner whose head outputs zero returns ``H[:, -1] + 0.94 (C - H[:, -1])``
+    residual future ``(C - H[:, -1]) / scale`` (the units the coarse head predicts in) and the last
+    history frame is added back: a refiner whose head outputs zero returns ``H[:, -1] + 0.94 (C - H[:, -1])``
     (for S = 20), a shrink towards "hold the last frame" rather than towards the normalised origin.
     """
     if not cfg.residual:
         return refine(net, params, C, z, cfg.refine_steps)
     base = H[:, -1:, :]
-    return base + refine(net, params, C - base, z, cfg.refine_steps)
+    sc = 1.0 if scale is None else scale[None]
+    return base + sc * refine(net, params, (C - base) / sc, z, cfg.refine_steps)
 
 
 def refine_loss(X_hat, Y):

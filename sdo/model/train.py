@@ -46,8 +46,9 @@ def _predict_fn(cfg: PredictorConfig, D: int):
     coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
 
     def f(params, H):
-        C, z = coarse_net.apply({"params": params["coarse"]}, H)
-        X = refine_future(ref_net, params["refine"], C, z, H, cfg)
+        sc = params.get("res_scale")
+        C, z = coarse_net.apply({"params": params["coarse"]}, H, sc)
+        X = refine_future(ref_net, params["refine"], C, z, H, cfg, sc)
         return {"z": z, "coarse": C, "refined": X}
 
     return jax.jit(f)
@@ -157,7 +158,10 @@ class PredictorBundle:
 
 def init_params(cfg: PredictorConfig, state_dim: int, seed: int):
     kc, kr = jax.random.split(jax.random.PRNGKey(seed))
-    return {"coarse": init_coarse(cfg, state_dim, kc), "refine": init_refiner(cfg, state_dim, kr)}
+    p = {"coarse": init_coarse(cfg, state_dim, kc), "refine": init_refiner(cfg, state_dim, kr)}
+    if cfg.residual:  # the residual head's unit per (horizon, dim); train_predictor sets it from data
+        p["res_scale"] = jnp.ones((cfg.n_fut, state_dim), jnp.float32)
+    return p
 
 
 def param_count(cfg: PredictorConfig, state_dim: int) -> dict:
@@ -180,39 +184,39 @@ def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
     coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
     opt, opt2 = _optimizer(tc, 1), _optimizer(tc, 2)
 
-    def l1(p, H, Y):
-        C, _ = coarse_net.apply({"params": p}, H)
+    def l1(p, H, Y, sc):
+        C, _ = coarse_net.apply({"params": p}, H, sc)
         return coarse_loss(C, Y)
 
-    def l2(pr, pc, H, Y):
-        C, z = coarse_net.apply({"params": pc}, H)
+    def l2(pr, pc, H, Y, sc):
+        C, z = coarse_net.apply({"params": pc}, H, sc)
         C, z = jax.lax.stop_gradient(C), jax.lax.stop_gradient(z)
-        return refine_loss(refine_future(ref_net, pr, C, z, H, cfg), Y)
+        return refine_loss(refine_future(ref_net, pr, C, z, H, cfg, sc), Y)
 
     @jax.jit
-    def step1(p, o, H, Y):
-        loss, g = jax.value_and_grad(l1)(p, H, Y)
+    def step1(p, o, H, Y, sc):
+        loss, g = jax.value_and_grad(l1)(p, H, Y, sc)
         u, o = opt.update(g, o, p)
         return optax.apply_updates(p, u), o, loss
 
     @jax.jit
-    def step2(pr, o, pc, H, Y):
-        loss, g = jax.value_and_grad(l2)(pr, pc, H, Y)
+    def step2(pr, o, pc, H, Y, sc):
+        loss, g = jax.value_and_grad(l2)(pr, pc, H, Y, sc)
         u, o = opt2.update(g, o, pr)
         return optax.apply_updates(pr, u), o, loss
 
     @jax.jit
-    def sse(pc, pr, H, Y, w):
+    def sse(pc, pr, sc, H, Y, w):
         """Per-chunk weighted sums of squared error of coarse and refined futures."""
-        C, z = coarse_net.apply({"params": pc}, H)
-        X = refine_future(ref_net, pr, C, z, H, cfg)
+        C, z = coarse_net.apply({"params": pc}, H, sc)
+        X = refine_future(ref_net, pr, C, z, H, cfg, sc)
         per_c = jnp.mean((C - Y) ** 2, axis=(1, 2))
         per_r = jnp.mean((X - Y) ** 2, axis=(1, 2))
         return jnp.sum(per_c * w), jnp.sum(per_r * w)
 
     @jax.jit
-    def sse_coarse(pc, H, Y, w):
-        C, _ = coarse_net.apply({"params": pc}, H)
+    def sse_coarse(pc, sc, H, Y, w):
+        C, _ = coarse_net.apply({"params": pc}, H, sc)
         return jnp.sum(jnp.mean((C - Y) ** 2, axis=(1, 2)) * w)
 
     return opt, opt2, step1, step2, sse, sse_coarse
@@ -297,6 +301,8 @@ def train_predictor(
     H_rf_eval, Y_rf_eval = H_refine[sub2], Y_refine[sub2]
 
     p0 = init_params(model_cfg, D, seed)
+    # the residual head's fixed unit (not trained; see residual_scale), ones without residual
+    sc = jnp.asarray(residual_scale(H_train, Y_train)) if model_cfg.residual else jnp.ones((model_cfg.n_fut, D))
     state = {
         "stage": 1, "step": 0,
         "coarse": p0["coarse"], "refine": p0["refine"],
@@ -327,15 +333,15 @@ def train_predictor(
         metrics, hv = {}, None
         if stage == 1:
             metrics["pretrain/coarse_train"] = _eval(sse_coarse, H_tr_eval, Y_tr_eval, EVAL_CHUNK,
-                                                     state["coarse"], refined=False)
+                                                     state["coarse"], sc, refined=False)
             if has_val:
-                hv = _eval(sse_coarse, H_val, Y_val, EVAL_CHUNK, state["coarse"], refined=False)
+                hv = _eval(sse_coarse, H_val, Y_val, EVAL_CHUNK, state["coarse"], sc, refined=False)
                 metrics["pretrain/coarse_heldout"] = hv
         else:
             metrics["pretrain/refine_train"] = _eval(sse, H_rf_eval, Y_rf_eval, EVAL_CHUNK, state["coarse"],
-                                                     state["refine"], refined=True)[1]
+                                                     state["refine"], sc, refined=True)[1]
             if has_val:
-                c, hv = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], refined=True)
+                c, hv = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], sc, refined=True)
                 metrics.update({"pretrain/refine_heldout": hv, "pretrain/heldout_coarse_mse": c,
                                 "pretrain/heldout_refined_mse": hv})
         return metrics, hv
@@ -350,15 +356,15 @@ def train_predictor(
         while state["step"] < total:
             if should_stop():
                 save()
-                return _params_of(state), {"interrupted": True, "stage": state["stage"], "step": state["step"],
+                return _params_of(state, sc, model_cfg), {"interrupted": True, "stage": state["stage"], "step": state["step"],
                                            "resumed_from": resumed_from}
             Hs, Ys = (H_train, Y_train) if stage == 1 else (H_refine, Y_refine)
             idx = np.random.default_rng([seed, stage, state["step"]]).integers(0, len(Hs), tc.batch_size)
             H, Y = Hs[idx], Ys[idx]
             if stage == 1:
-                state["coarse"], state["opt1"], _ = step1(state["coarse"], state["opt1"], H, Y)
+                state["coarse"], state["opt1"], _ = step1(state["coarse"], state["opt1"], H, Y, sc)
             else:
-                state["refine"], state["opt2"], _ = step2(state["refine"], state["opt2"], state["coarse"], H, Y)
+                state["refine"], state["opt2"], _ = step2(state["refine"], state["opt2"], state["coarse"], H, Y, sc)
             state["step"] += 1
             s = state["step"]
             if s % tc.eval_every == 0 or s == total:
@@ -389,10 +395,21 @@ def train_predictor(
             "coarse_stopped_early": bool(state["stopped_early_1"]), "refine_stopped_early": bool(state["stopped_early_2"]),
             "wall_s": time.perf_counter() - t0}
     if has_val:
-        c, r = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], refined=True)
+        c, r = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], sc, refined=True)
         info.update({"heldout_coarse_mse": c, "heldout_refined_mse": r})
-    return _params_of(state), info
+    return _params_of(state, sc, model_cfg), info
 
 
-def _params_of(state) -> dict:
-    return {"coarse": state["coarse"], "refine": state["refine"]}
+def residual_scale(H, Y) -> np.ndarray:
+    """Per (horizon, dimension) std of the future residual ``Y - H[:, -1]`` over training windows
+    (normalised space), floored at 1e-3: the unit of a residual predictor's head (its output is
+    ``H[:, -1] + scale * head``), so the one-step correction is as well conditioned as the 30-step one."""
+    R = np.asarray(Y, np.float64) - np.asarray(H, np.float64)[:, -1:, :]
+    return np.maximum(R.std(axis=0), 1e-3).astype(np.float32)
+
+
+def _params_of(state, sc=None, cfg=None) -> dict:
+    out = {"coarse": state["coarse"], "refine": state["refine"]}
+    if cfg is not None and cfg.residual:
+        out["res_scale"] = jnp.asarray(sc)
+    return out

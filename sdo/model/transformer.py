@@ -14,7 +14,8 @@ Architecture (sizes from ``PredictorConfig``; Table 1 by default):
   ``d_model -> D`` projection, giving ``C`` (n_fut, D) per history.
 
 With ``PredictorConfig.residual`` (issue 18) the projection is a zero-initialised *correction* to the
-last history frame, ``C = H[:, -1] + Dense(h)``: a head that outputs zero is exactly "hold the last
+last history frame, ``C = H[:, -1] + scale * Dense(h)`` (``scale`` (n_fut, D) a fixed per-horizon unit,
+``sdo.model.train.residual_scale``): a head that outputs zero is exactly "hold the last
 frame", and training starts from that forecast instead of from a random one.
 
 The coarse loss is Eq. 7, :func:`coarse_loss`. Dropout is not part of Table 1; a non-zero
@@ -104,7 +105,7 @@ class CoarsePredictor(nn.Module):
     state_dim: int
 
     @nn.compact
-    def __call__(self, H):
+    def __call__(self, H, scale=None):
         c = self.cfg
         B = H.shape[0]
         x = nn.Dense(c.d_model, name="in_proj")(H) + sinusoidal(c.n_hist, c.d_model)[None]
@@ -123,7 +124,8 @@ class CoarsePredictor(nn.Module):
         h = q + FeedForward(c.d_model, c.ff_dim, name="out_mlp")(nn.LayerNorm(name="out_mlp_norm")(q))
         if c.residual:
             zero = nn.initializers.zeros
-            C = H[:, -1:, :] + nn.Dense(self.state_dim, name="out_proj", kernel_init=zero, bias_init=zero)(h)
+            delta = nn.Dense(self.state_dim, name="out_proj", kernel_init=zero, bias_init=zero)(h)
+            C = H[:, -1:, :] + (delta if scale is None else delta * scale[None])
         else:
             C = nn.Dense(self.state_dim, name="out_proj")(h)
         return C, z
