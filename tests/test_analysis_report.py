@@ -1,4 +1,5 @@
 """Report builder: full, empty and partial stores; manifest staleness; index page."""
+import dataclasses
 import json
 
 import numpy as np
@@ -61,8 +62,7 @@ def test_manifest_staleness(tmp_path):
     runs = st.runs.copy()
     i = runs.index[(runs.kind == "formal") & (runs.condition == "sdo") & (runs.seed == 2)][0]
     runs.loc[i, "eval_return"] += 0.5
-    r3 = build_report(StudyTables(runs=runs, curves=st.curves, spearman=st.spearman, lock=st.lock,
-                                  roles=st.roles, settings=st.settings), tmp_path, study="s", provenance={}, n_boot=NB)
+    r3 = build_report(dataclasses.replace(st, runs=runs), tmp_path, study="s", provenance={}, n_boot=NB)
     assert "fig6_paired" in r3.built and "table5_return" in r3.built
     assert "fig3_validation" in r3.skipped and "fig4_spearman" in r3.skipped
     man3 = json.loads((tmp_path / "manifest.json").read_text())
@@ -71,8 +71,7 @@ def test_manifest_staleness(tmp_path):
     # row order of the store does not change hashes; a deleted output file is rebuilt
     shuffled = runs.sample(frac=1.0, random_state=1)
     (tmp_path / "figures" / "fig4_spearman.png").unlink()
-    r4 = build_report(StudyTables(runs=shuffled, curves=st.curves, spearman=st.spearman, lock=st.lock,
-                                  roles=st.roles, settings=st.settings), tmp_path, study="s", provenance={}, n_boot=NB)
+    r4 = build_report(dataclasses.replace(st, runs=shuffled), tmp_path, study="s", provenance={}, n_boot=NB)
     assert r4.built == ["fig4_spearman"]
     # force rebuilds everything
     r5 = build_report(st, tmp_path, study="s", provenance={}, n_boot=NB, force=True)

@@ -58,8 +58,16 @@ def synth_tables(seed: int = 0, n_formal: int = 5) -> StudyTables:
     ])
     settings = {"ppo": {"total_timesteps": 300_000_000, "num_envs": 2048, "learning_rate": 1e-4},
                 "sdo": dict(LOCK, energy_clip=3.0)}
+    within = pd.concat([pd.DataFrame(sp).assign(clip=c, rho=lambda d, k=k: d["rho"] - 0.1 * k)
+                        for k, c in enumerate(("walk", "run"))], ignore_index=True)
+    fc = pd.DataFrame([dict(model="m", split=sp_, horizon=h, forecast=f, mse=0.01 * h * (i + 1))
+                       for sp_ in ("unseen", "heldout") for h in (1, 5, 15, 30)
+                       for i, f in enumerate(("refined", "coarse", "hold_last", "constant_velocity", "linear"))])
+    ps = pd.DataFrame([dict(model="m", reference="walk_turn", role="formal", tau_distance=t, median_d_prior=0.02,
+                            median_d_hold_last=0.03, mean_agreement_perfect_tracker=float(np.exp(-0.02 / t)))
+                       for t in (0.5, 4.0, 16.0)])
     return StudyTables(runs=runs, curves=curves, spearman=pd.DataFrame(sp), lock=dict(LOCK), roles=roles,
-                       settings=settings)
+                       settings=settings, spearman_within=within, forecast=fc, prior_sanity=ps)
 
 
 def test_synth_tables_shape():
