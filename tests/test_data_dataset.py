@@ -31,9 +31,14 @@ def test_default_roles(ds):
     assert ds.layout.state_dim() == 69 and ds.layout.nq == 35 and ds.layout.nv == 34
     assert set(ds.roles["validation"]).isdisjoint(ds.roles["pretrain"])
     assert set(ds.roles["validation"]).isdisjoint(ds.roles["calibration"])
-    assert set(ds.roles["calibration"]) <= set(ds.roles["pretrain"])
+    # issue 18: calibration and validation are never pretrained on, and neither is a source clip of the
+    # formal reference (the five walker clips)
+    assert set(ds.roles["calibration"]).isdisjoint(ds.roles["pretrain"])
+    walker = {n for n, t in ds.trajectories.items() if t.collection == "walker"}
+    assert walker and walker.isdisjoint(ds.roles["calibration"]) and walker.isdisjoint(ds.roles["validation"])
     assert ds.roles["formal"] == ("walk_turn",)
-    assert len(ds.roles["pretrain"]) + len(ds.roles["validation"]) == 20
+    assert ds.roles["calibration"] == ("walk",) and ds.roles["validation"] == ("run",)
+    assert len(ds.roles["pretrain"]) + len(ds.roles["validation"]) + len(ds.roles["calibration"]) == 20
 
 
 def test_formal_reference(ds):
