@@ -31,9 +31,14 @@ def test_default_roles(ds):
     assert ds.layout.state_dim() == 69 and ds.layout.nq == 35 and ds.layout.nv == 34
     assert set(ds.roles["validation"]).isdisjoint(ds.roles["pretrain"])
     assert set(ds.roles["validation"]).isdisjoint(ds.roles["calibration"])
-    assert set(ds.roles["calibration"]) <= set(ds.roles["pretrain"])
+    # issue 18: calibration and validation are never pretrained on, and neither is a source clip of the
+    # formal reference (the five walker clips)
+    assert set(ds.roles["calibration"]).isdisjoint(ds.roles["pretrain"])
+    walker = {n for n, t in ds.trajectories.items() if t.collection == "walker"}
+    assert walker and walker.isdisjoint(ds.roles["calibration"]) and walker.isdisjoint(ds.roles["validation"])
     assert ds.roles["formal"] == ("walk_turn",)
-    assert len(ds.roles["pretrain"]) + len(ds.roles["validation"]) == 20
+    assert ds.roles["calibration"] == ("walk",) and ds.roles["validation"] == ("run",)
+    assert len(ds.roles["pretrain"]) + len(ds.roles["validation"]) + len(ds.roles["calibration"]) == 20
 
 
 def test_formal_reference(ds):
@@ -192,6 +197,11 @@ def test_cli_export_spec_and_errors(tmp_path, saved):
                     "      roles:\n        pretrain: ['walker/*']\n        calibration: ['walker/turn_left0']\n"
                     "        validation: ['deepmimic/walk']\n        allow_overlap: [[pretrain, calibration]]\n")
     out = tmp_path / "o.npz"
+    # calibration on a clip the formal walk_turn is composed from: refused, one line naming file and field
+    r = _cli("export", str(spec), "-o", str(out))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert f"{spec}: data.roles.calibration: clip 'turn_left0' is a source clip of the formal reference" in r.stderr
+    spec.write_text(spec.read_text().replace("[[pretrain, calibration]]", "[[pretrain, calibration], [calibration, formal]]"))
     r = _cli("export", str(spec), "-o", str(out))
     assert r.returncode == 0, r.stderr
     d = MotionDataset.load(out)
