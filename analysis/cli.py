@@ -6,7 +6,8 @@
     sdo-report --tables DIR [--out DIR] [--study NAME]  study report from CSV/JSON tables (runs.csv, ...)
 
 Dispatch: a first argument ``paired`` selects the paired subcommand; anything else is the report path.
-Bad input exits with status 2 and one line ``FILE: message`` on stderr.
+Bad input exits with status 2 and one line ``FILE: message`` on stderr; a spec none of whose runs is
+in the store exits with status 1 and one line saying what to run.
 """
 from __future__ import annotations
 
@@ -136,13 +137,13 @@ def _render(res, seeds, b, t, path) -> str:
 
 def paired_main(argv: Sequence[str]) -> int:
     ap = _Parser(prog="sdo-report paired", description="Paired comparison of two columns of a per-seed CSV")
-    ap.add_argument("file")
-    ap.add_argument("--baseline", default="baseline")
-    ap.add_argument("--treatment", default="sdo")
-    ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--alpha", type=float, default=0.05)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--n-boot", type=int, default=10_000)
+    ap.add_argument("file", help="a CSV with one row per seed (optional 'seed' column) and one column per arm")
+    ap.add_argument("--baseline", default="baseline", help="column of the baseline arm (default: baseline)")
+    ap.add_argument("--treatment", default="sdo", help="column of the treatment arm (default: sdo)")
+    ap.add_argument("--json", action="store_true", help="print one JSON object instead of the readable summary")
+    ap.add_argument("--alpha", type=float, default=0.05, help="two-sided level of the tests and CIs (default 0.05)")
+    ap.add_argument("--seed", type=int, default=0, help="random seed of the bootstrap and permutation test (default 0)")
+    ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     a = ap.parse_args(list(argv))
     if not 0 < a.alpha < 1:
         print(f"{a.file}: --alpha must be in (0, 1), got {a.alpha}", file=sys.stderr)
@@ -167,23 +168,35 @@ def paired_main(argv: Sequence[str]) -> int:
 
 # -------------------------------------------------------------------------------------------- report
 def report_main(argv: Sequence[str]) -> int:
-    ap = _Parser(prog="sdo-report", description="Build a study report (figures, tables, paired stats, index.html)")
+    ap = _Parser(prog="sdo-report", description="Build a study report (headline, figures, tables, paired stats, "
+                 "index.html). Also: `sdo-report paired FILE.csv` (paired statistics of a per-seed CSV; see "
+                 "`sdo-report paired --help`).",
+                 epilog="Exit codes: 0 built, 1 nothing of that study in the store (the line says what to run), "
+                        "2 bad input (one line on stderr).")
     ap.add_argument("spec", nargs="?", help="study spec file (experiments/*.yaml)")
-    ap.add_argument("--experiment", help="MLflow experiment name instead of a spec")
-    ap.add_argument("--tables", help="directory with runs.csv [curves.csv spearman.csv roles.csv lock.json settings.json]")
-    ap.add_argument("--study", help="study name (with --tables; default: the directory name)")
-    ap.add_argument("--out", help="output directory (default reports/<study>)")
-    ap.add_argument("--store", help="run store directory")
+    ap.add_argument("--experiment", metavar="NAME", help="MLflow experiment name instead of a spec")
+    ap.add_argument("--tables", metavar="DIR",
+                    help="directory with runs.csv [curves.csv spearman.csv roles.csv stages.csv lock.json settings.json]")
+    ap.add_argument("--study", metavar="NAME", help="study name (with --tables; default: the directory name)")
+    ap.add_argument("--out", metavar="DIR", help="output directory (default reports/<study>)")
+    ap.add_argument("--store", metavar="DIR", help="run store directory (default ./runs)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                     help="the spec overrides the runs were made with (as given to sdo-run --set)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--n-boot", type=int, default=10_000)
+    ap.add_argument("--seed", type=int, default=0, help="random seed of the bootstrap and permutation tests (default 0)")
+    ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     ap.add_argument("--force", action="store_true", help="rebuild every figure and table")
     a = ap.parse_args(list(argv))
     chosen = [x for x in (a.spec, a.experiment, a.tables) if x]
     if len(chosen) != 1:
         ap.error("give exactly one of SPEC, --experiment NAME, --tables DIR (or use `sdo-report paired FILE.csv`)")
-    from analysis.report import ReportSourceUnavailable, StudyTables, build_report, build_report_from_spec
+    if a.study and not a.tables:
+        ap.error("--study needs --tables (a spec or an experiment names its own study)")
+    if a.overrides and not a.spec:
+        ap.error("--set needs SPEC (it overrides fields of the spec)")
+    if a.store and a.tables:
+        ap.error("--store does not apply to --tables (the tables are the input)")
+    from analysis.report import (NothingToReport, ReportSourceUnavailable, StudyTables, build_report,
+                                 build_report_from_spec)
 
     kw = dict(seed=a.seed, n_boot=a.n_boot, force=a.force)
     where = a.tables or a.spec or a.experiment
@@ -198,6 +211,9 @@ def report_main(argv: Sequence[str]) -> int:
                 raise FileNotFoundError(f"{a.spec}: no such file")
             res = build_report_from_spec(a.spec, a.out, a.store, experiment=a.experiment,
                                          overrides=a.overrides, **kw)
+    except NothingToReport as e:
+        print(str(e), file=sys.stderr)
+        return 1
     except ReportSourceUnavailable as e:
         print(f"{where}: {e}", file=sys.stderr)
         return 2
@@ -205,10 +221,17 @@ def report_main(argv: Sequence[str]) -> int:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(msg if msg.startswith(str(where)) else f"{where}: {msg}", file=sys.stderr)
         return 2
-    print(f"report: {res.index_html}")
+    if res.kept_previous is not None:
+        print(f"report: {res.kept_previous}/index.html kept: this build has no paired formal comparison and that "
+              f"report has one; the new build is {res.index_html}")
+    else:
+        print(f"report: {res.index_html}")
     print(f"built {len(res.built)}, up to date {len(res.skipped)}")
     for m in res.missing:
         print(f"missing: {m}")
+    if res.headline is not None:
+        print()
+        print(res.headline.text(), end="")
     return 0
 
 

@@ -362,6 +362,9 @@ def save_figure(fig: Figure, path_stem: str | os.PathLike, formats: Sequence[str
         os.close(fd)
         try:
             fig.savefig(tmp, format=fmt, dpi=dpi, metadata={"CreationDate": None} if fmt == "pdf" else None)
+            from analysis.tables import FILE_MODE
+
+            os.chmod(tmp, FILE_MODE)
             os.replace(tmp, target)
         except BaseException:
             if os.path.exists(tmp):

@@ -12,11 +12,13 @@ unchanged and whose files exist is not rebuilt; one whose inputs changed is rebu
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import html
 import json
 import math
 import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -32,6 +34,7 @@ __all__ = [
     "StudyTables",
     "ReportResult",
     "ReportSourceUnavailable",
+    "NothingToReport",
     "build_report",
     "build_report_from_spec",
     "code_version",
@@ -46,6 +49,10 @@ FAMILY = {"return": "eval_return", "episode_length": "eval_episode_length"}
 
 class ReportSourceUnavailable(RuntimeError):
     """The run-store reader (``sdo.orchestrate.report_source``) is not available."""
+
+
+class NothingToReport(LookupError):
+    """The store holds no run of the study asked for (the message says what to run)."""
 
 
 # ----------------------------------------------------------------------------------------- inputs
@@ -68,10 +75,13 @@ class StudyTables:
     lock: dict | None = None
     roles: pd.DataFrame | None = None
     settings: dict | None = None
+    # one row per stage of the plan: stage, kind, status, runs, done, failed, locked, wall_s (the headline)
+    stages: pd.DataFrame | None = None
 
     @classmethod
     def from_dir(cls, path: str | os.PathLike) -> "StudyTables":
-        """Read ``runs.csv, curves.csv, spearman.csv, roles.csv, lock.json, settings.json`` (each optional)."""
+        """Read ``runs.csv, curves.csv, spearman.csv, roles.csv, stages.csv, lock.json, settings.json`` (each
+        optional)."""
         p = Path(path)
         if not p.is_dir():
             raise FileNotFoundError(f"{p}: not a directory")
@@ -97,7 +107,8 @@ class StudyTables:
                 raise ValueError(f"{f}: invalid JSON: {e}") from None
 
         return cls(runs=csv("runs.csv"), curves=csv("curves.csv"), spearman=csv("spearman.csv"),
-                   lock=js("lock.json"), roles=csv("roles.csv"), settings=js("settings.json"))
+                   lock=js("lock.json"), roles=csv("roles.csv"), settings=js("settings.json"),
+                   stages=csv("stages.csv"))
 
 
 @dataclass(frozen=True)
@@ -109,6 +120,9 @@ class ReportResult:
     missing: list[str]
     files: dict[str, list[str]]
     paired: dict | None = None
+    headline: Any = None  # analysis.headline.Headline
+    # set when the new build was put aside because it lacks what the report it would replace has
+    kept_previous: Path | None = None
 
 
 # ------------------------------------------------------------------------------------------ hashing
@@ -298,8 +312,57 @@ def _load_manifest(path: Path) -> dict:
 def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
                  provenance: Mapping[str, Any] | None = None, n_boot: int = 10_000, seed: int = 0,
                  alpha: float = 0.05, force: bool = False) -> ReportResult:
-    """Write the study report into ``out_dir`` and return what was built, skipped and missing."""
+    """Write the study report into ``out_dir`` and return what was built, skipped and missing.
+
+    The report is built in a hidden sibling folder (``.<name>.building-<pid>``, seeded with a copy of
+    the current report so that up-to-date figures are not redrawn) and moved into place only when the
+    build finished. A build that lacks the paired formal comparison the current report has (a failed or
+    half-run variant) does not replace it: it goes to ``<name>.incomplete/`` and ``kept_previous`` says
+    so. A failed build leaves the current report as it was."""
     out = Path(out_dir)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = out.parent / f".{out.name}.building-{os.getpid()}"
+    if staging.exists():
+        shutil.rmtree(staging)
+    if out.is_dir():
+        shutil.copytree(out, staging, symlinks=True)
+    else:
+        staging.mkdir()
+    try:
+        res = _build_into(tables, staging, study=study, provenance=provenance, n_boot=n_boot, seed=seed,
+                          alpha=alpha, force=force)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    target, kept = out, None
+    if _paired_available(out) and not (res.paired or {}).get("available"):
+        target, kept = out.with_name(out.name + ".incomplete"), out
+    _swap_in(staging, target)
+    return dataclasses.replace(res, out_dir=target, index_html=target / "index.html", kept_previous=kept)
+
+
+def _paired_available(report_dir: Path) -> bool:
+    try:
+        return bool(json.loads((report_dir / "paired.json").read_text()).get("available"))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _swap_in(src: Path, dst: Path) -> None:
+    """Put the finished folder ``src`` at ``dst`` (two renames; the old one is removed afterwards)."""
+    old = None
+    if dst.exists():
+        old = dst.parent / f".{dst.name}.old-{os.getpid()}"
+        if old.exists():
+            shutil.rmtree(old)
+        os.rename(dst, old)
+    os.rename(src, dst)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mapping[str, Any] | None,
+                n_boot: int, seed: int, alpha: float, force: bool) -> ReportResult:
     out.mkdir(parents=True, exist_ok=True)
     missing: list[str] = []
     provenance = dict(provenance or {})
@@ -502,10 +565,16 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
     }
     T.atomic_write_text(manifest_path, _dump_json(manifest))
 
+    from analysis.headline import build_headline
+
+    head = build_headline(tables, study, paired)
+    T.atomic_write_text(out / "headline.txt", head.text())
+    if tables.stages is not None and len(tables.stages):
+        T.atomic_write_text(out / "stages.csv", tables.stages.to_csv(index=False))
     index = out / "index.html"
-    T.atomic_write_text(index, _render_index(study, artifacts, files, missing, paired, provenance, runs))
+    T.atomic_write_text(index, _render_index(study, artifacts, files, missing, paired, provenance, runs, head))
     return ReportResult(out_dir=out, index_html=index, built=built, skipped=skipped, missing=missing,
-                        files=files, paired=paired)
+                        files=files, paired=paired, headline=head)
 
 
 # ------------------------------------------------------------------------------------------- HTML
@@ -542,7 +611,9 @@ def paired_summary_frame(paired: Mapping[str, Any]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _render_index(study, artifacts, files, missing, paired, provenance, runs) -> str:
+def _render_index(study, artifacts, files, missing, paired, provenance, runs, head=None) -> str:
+    from analysis.headline import headline_html
+
     e = html.escape
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'>",
@@ -550,10 +621,14 @@ def _render_index(study, artifacts, files, missing, paired, provenance, runs) ->
         "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em}"
         "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;font-size:13px}"
         "img{max-width:100%;border:1px solid #eee}.missing{background:#fff4e5;border:1px solid #f0a030;"
-        "padding:.5em 1em}figure{margin:1.5em 0}figcaption{color:#444;font-size:14px}</style></head><body>",
+        "padding:.5em 1em}figure{margin:1.5em 0}figcaption{color:#444;font-size:14px}"
+        ".headline{background:#eef4ff;border:1px solid #7a9cd6;padding:.5em 1em}.headline .warn{color:#a04000}"
+        "</style></head><body>",
         f"<h1>SDO study report: {e(study)}</h1>",
+        headline_html(head) if head is not None else "",
         "<p>Files: <a href='runs.csv'>runs.csv</a> · <a href='paired.json'>paired.json</a> · "
-        "<a href='provenance.json'>provenance.json</a> · <a href='manifest.json'>manifest.json</a></p>",
+        "<a href='provenance.json'>provenance.json</a> · <a href='manifest.json'>manifest.json</a> · "
+        "<a href='headline.txt'>headline.txt</a></p>",
     ]
     if missing:
         parts.append("<div class='missing'><h2>Missing or incomplete</h2><ul>")
@@ -564,7 +639,9 @@ def _render_index(study, artifacts, files, missing, paired, provenance, runs) ->
     n = len(runs)
     if n:
         counts = runs.groupby(["kind", "status"], dropna=False).size().reset_index(name="runs")
-        parts.append(f"<h2>Runs ({n})</h2>" + counts.to_html(index=False, na_rep="—"))
+        all_runs = sum(int(v) for v in (provenance.get("runs") or {}).values()) if isinstance(provenance.get("runs"), Mapping) else 0
+        of = f" of the study's {all_runs} (data, predictor and calibration runs are not listed)" if all_runs > n else ""
+        parts.append(f"<h2>Control runs ({n}{of})</h2>" + counts.to_html(index=False, na_rep="—"))
     parts.append("<h2>Paired formal comparison (baseline vs sdo)</h2>")
     if paired.get("available"):
         parts.append("<p>Family: " + ", ".join(e(x) for x in paired["family"]) +

@@ -318,19 +318,28 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         singles = [restore_runner(template, c.ckpt.latest()[1]) for c in ctxs]
         runner = jax.tree.map(lambda *xs: jnp.stack(xs), *singles)
     total = ppo.num_updates
+    per_update = ppo.num_envs * ppo.num_steps  # env-steps a run takes per PPO update
+    rate = [None]  # the last chunk's measured env-steps/s of one run (train_many's timing, no compile)
+    for c in ctxs:  # train_many builds (or loads from the cache) its XLA programs first
+        c.progress(steps[0] * per_update, total * per_update, phase="compiling", unit="env-steps")
 
     def checkpoint_fn(update, r):
         for i, c in enumerate(ctxs):
             c.ckpt.save(update, serialize_runner(jax.tree.map(lambda x: x[i], r)))
-            c.progress(update, total)
+            c.progress(update * per_update, total * per_update, phase="training", unit="env-steps",
+                       **({"sps": rate[0]} if rate[0] else {}))
         if any(c.should_stop() for c in ctxs):
             raise Interrupted()
 
     def metrics_fn(i, update, row):
         ctxs[i].log_metrics(update, row)
+        if row.get("train/sps"):
+            rate[0] = float(row["train/sps"]) / len(ctxs)
 
     res = train_many(ppo, env, rngs, sdo, runner=runner, trainer=trainer,
                      checkpoint_fn=checkpoint_fn, metrics_fn=metrics_fn)
+    for c in ctxs:
+        c.progress(total * per_update, total * per_update, phase="evaluating", unit="env-steps")
     results: list = []
     device = _device()
     for i, c in enumerate(ctxs):

@@ -7,7 +7,10 @@
     sdo-run status SPEC [--store DIR] [--json] [--set k=v ...]
 
 When the runs are over (not on --dry-run, a refusal or Ctrl-C) the study report is built into
-reports/<study>/ (--report-dir DIR, --no-report); a report error is printed and does not change the exit code.
+reports/<study>/ (--report-dir DIR, --no-report; a user's output, git-ignored); a report error is
+printed and does not change the exit code. The last lines printed are the headline: what each stage
+finished, the paired result, the policies against a zero-torque policy, and a warning where the
+budget cannot show the paper's effect. A flag that only applies with another one is refused without it.
 
 Exit codes: 0 done, 1 some run failed, 2 refused input (one line on stderr, nothing written),
 130 interrupted (resumable: run the same command again).
@@ -30,12 +33,35 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", default=None, metavar="STAGE", help="only this stage and what it needs")
 
 
+SUBCOMMANDS = {
+    "run": "(the default: `sdo-run SPEC`) run whatever the study still needs, then report and print the headline",
+    "sync": "re-sync the run store into MLflow (after --no-mlflow, a server outage, or runs made elsewhere)",
+    "status": "show every run's key, stage, condition, seed and status (done / partial / todo / waiting)",
+}
+DESCRIPTIONS = {
+    "run": "Run a study spec: every stage's runs that are not done yet (resumable), then the report and "
+           "a headline of what it found.",
+    "sync": SUBCOMMANDS["sync"].capitalize() + ".",
+    "status": SUBCOMMANDS["status"].capitalize() + ".",
+}
+EPILOG = ("subcommands:\n" + "\n".join(f"  {k:<7} {v}" for k, v in SUBCOMMANDS.items()) +
+          "\n\n`sdo-run sync --help`, `sdo-run status --help`: their options.\n"
+          "exit codes: 0 done, 1 some run failed, 2 refused input (one line on stderr, nothing written), "
+          "130 interrupted (run the same command again to resume).")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, no usage block
+        self.exit(EXIT_USAGE, f"{self.prog}: {message}\n")
+
+
 def _parser(cmd: str) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"sdo-run{'' if cmd == 'run' else ' ' + cmd}",
-                                description=__doc__.split("\n\n")[0])
+    p = _Parser(prog=f"sdo-run{'' if cmd == 'run' else ' ' + cmd}", description=DESCRIPTIONS[cmd],
+                epilog=EPILOG if cmd == "run" else None, formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(p)
     if cmd in ("run", "status"):
-        p.add_argument("--json", action="store_true", help="print the plan as JSON")
+        p.add_argument("--json", action="store_true",
+                       help="print the plan as JSON" + (" (with --dry-run)" if cmd == "run" else ""))
     if cmd == "run":
         p.add_argument("--dry-run", action="store_true", help="print the plan and exit")
         p.add_argument("--executor", choices=["auto", "inprocess", "ray"], default="auto",
@@ -49,10 +75,11 @@ def _parser(cmd: str) -> argparse.ArgumentParser:
         p.add_argument("--no-report", action="store_true",
                        help="do not build the study report at the end (also: environment SDO_NO_REPORT=1)")
     if cmd in ("run", "sync"):
-        p.add_argument("--tracking-uri", default="sqlite:///mlflow.db", help="MLflow tracking URI")
+        p.add_argument("--tracking-uri", default=None,
+                       help="MLflow tracking URI (default sqlite:///mlflow.db, the UI: `mlflow ui --backend-store-uri URI`)")
     if cmd == "run":
         p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
-        p.add_argument("--sync-every", type=float, default=10.0, metavar="S",
+        p.add_argument("--sync-every", type=float, default=None, metavar="S",
                        help="seconds between MLflow metric syncs of running runs (default 10)")
     return p
 
@@ -67,7 +94,22 @@ def main(argv: list[str] | None = None) -> int:
     cmd = argv[0] if argv and argv[0] in ("sync", "status") else "run"
     if cmd != "run":
         argv = argv[1:]
-    args = _parser(cmd).parse_args(argv)
+    parser = _parser(cmd)
+    args = parser.parse_args(argv)
+    if cmd == "run":
+        refuse = [(args.json and not args.dry_run, "--json needs --dry-run (it prints the plan as JSON)"),
+                  (args.report_dir is not None and args.no_report, "--report-dir contradicts --no-report"),
+                  (args.tracking_uri is not None and args.no_mlflow, "--tracking-uri contradicts --no-mlflow"),
+                  (args.sync_every is not None and args.no_mlflow, "--sync-every contradicts --no-mlflow"),
+                  (args.ray_address is not None and args.executor == "inprocess",
+                   "--ray-address needs --executor ray (or auto)")]
+        for bad, msg in refuse:
+            if bad:
+                parser.error(msg)
+        if args.sync_every is None:
+            args.sync_every = 10.0
+    if getattr(args, "tracking_uri", None) is None and cmd in ("run", "sync"):
+        args.tracking_uri = "sqlite:///mlflow.db"
     from .executors import ExecutorError
     from .registry import RegistryError
     from .spec import SpecError

@@ -1,5 +1,10 @@
-"""Progress reporting: rich bars (a bar per stage and per running run, steps/s and ETA) on a TTY,
-plain rate-limited lines otherwise; the plan table and the end-of-study summary."""
+"""Progress reporting: rich bars (a bar per stage and per running run, its phase, env-steps/s and ETA)
+on a TTY, plain throttled lines otherwise (``SDO_PROGRESS_EVERY`` seconds apart, default 15); the plan
+table and the end-of-study summary.
+
+A stage tells its phase through ``ctx.progress(done, total, phase=..., unit=..., sps=...)``:
+``compiling`` (building the XLA program), ``training``, ``evaluating``; ``unit`` names what ``done``
+counts (``env-steps`` for PPO) and ``sps`` is the measured rate per run in that unit."""
 from __future__ import annotations
 
 import sys
@@ -48,14 +53,51 @@ def print_plan(plan, stream: TextIO = sys.stdout) -> None:
     stream.write("total: " + ", ".join(f"{v} {k}" for k, v in sorted(c.items())) + "\n")
 
 
-class PlainReporter:
-    """Lines like ``[pretrain] 3f2a..: step 40/100 (12.5 steps/s, ETA 5s)`` at most every ``every`` s."""
+def _n(v: float) -> str:
+    return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
 
-    def __init__(self, stream: TextIO = sys.stdout, every: float = 5.0):
+
+def _eta(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 60}m{s % 60:02d}s" if s >= 60 else f"{s}s"
+
+
+class _RunState:
+    __slots__ = ("stage", "phase", "done", "total", "unit", "rate", "t0", "d0")
+
+    def __init__(self, stage: str):
+        self.stage, self.phase, self.done, self.total, self.unit = stage, "starting", 0.0, None, "steps"
+        self.rate: float | None = None
+        self.t0: float | None = None
+        self.d0 = 0.0
+
+
+def _phase_of(info: dict, done: float) -> str:
+    return str(info.get("phase") or ("running" if done else "starting"))
+
+
+class PlainReporter:
+    """Progress as plain lines (CI, ``nohup``, ``| tee``): per stage, one line when its runs enter a
+    new phase (``compiling``, ``training``, ``evaluating``; the driver adds ``writing``), and while they
+    stay in it at most one line every ``every`` seconds, e.g.
+
+        [formal] training 6 runs: 2,048/4,096 env-steps each, 410 env-steps/s a run, ETA 5s
+
+    The rate is the stage's measured one (``info['sps']``, the learner's own timing without compile
+    time) where given, else the progress since the phase began; the ETA divides what is left by it.
+    A line identical to the stage's previous one is never printed again."""
+
+    def __init__(self, stream: TextIO = sys.stdout, every: float | None = None, clock=time.monotonic):
+        import os
+
         self.stream = stream
-        self.every = every
-        self._last: dict[str, float] = {}
-        self._t0: dict[str, tuple[float, float]] = {}
+        self.every = float(os.environ.get("SDO_PROGRESS_EVERY", "15")) if every is None else every
+        self.clock = clock
+        self._runs: dict[str, _RunState] = {}
+        self._active: dict[str, set[str]] = {}  # stage -> keys of its running runs
+        self._last_t: dict[str, float] = {}
+        self._last_line: dict[str, str] = {}
+        self._last_phase: dict[str, str] = {}
 
     def _w(self, s: str) -> None:
         self.stream.write(s + "\n")
@@ -69,25 +111,58 @@ class PlainReporter:
         pass
 
     def run_started(self, run) -> None:
-        self._t0[run.key] = (time.monotonic(), None)
+        self._runs[run.key] = _RunState(run.stage)
+        self._active.setdefault(run.stage, set()).add(run.key)
         self._w(f"[{run.stage}] {run.key} start: {run.condition or '-'} seed={run.seed} {_fmt_params(run.params)}".rstrip())
 
     def run_progress(self, run, done: float, total: float | None, info: dict) -> None:
-        t = time.monotonic()
-        t0, d0 = self._t0.get(run.key, (t, None))
-        if d0 is None:
-            self._t0[run.key] = (t, done)
-            d0 = done
-        if t - self._last.get(run.key, 0.0) < self.every and not (total and done >= total):
+        t = self.clock()
+        rs = self._runs.get(run.key)
+        if rs is None:
+            rs = self._runs[run.key] = _RunState(run.stage)
+            self._active.setdefault(run.stage, set()).add(run.key)
+        phase = _phase_of(info, done)
+        if phase != rs.phase:
+            rs.phase, rs.t0, rs.d0, rs.rate = phase, t, float(done), None
+        rs.done, rs.total, rs.unit = float(done), total, str(info.get("unit", rs.unit))
+        if isinstance(info.get("sps"), (int, float)) and info["sps"] > 0:
+            rs.rate = float(info["sps"])
+        elif rs.t0 is not None and t > rs.t0 and done > rs.d0:
+            rs.rate = (done - rs.d0) / (t - rs.t0)
+        stage = run.stage
+        new_phase = self._last_phase.get(stage) != phase
+        if not new_phase and t - self._last_t.get(stage, -1e18) < self.every:
             return
-        self._last[run.key] = t
-        rate = (done - d0) / (t - t0) if t > t0 else 0.0
-        eta = f", ETA {int((total - done) / rate)}s" if total and rate > 0 else ""
-        extra = " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in info.items())
-        self._w(f"[{run.stage}] {run.key}: step {done:g}/{total if total is not None else '?'} "
-                f"({rate:.1f} steps/s{eta}) {extra}".rstrip())
+        line = self._stage_line(stage, phase)
+        if line == self._last_line.get(stage):
+            return
+        self._last_t[stage], self._last_line[stage], self._last_phase[stage] = t, line, phase
+        self._w(line)
+
+    def _stage_line(self, stage: str, phase: str) -> str:
+        active = sorted(self._active.get(stage, ()))
+        rs = [self._runs[k] for k in active if self._runs[k].phase == phase]
+        n = len(active)
+        head = f"[{stage}] {phase}" + (f" {n} runs" if n > 1 else "")
+        if not rs:
+            return head
+        r0 = min(rs, key=lambda r: r.done)
+        unit = r0.unit
+        if phase in ("compiling", "evaluating", "starting"):
+            return head
+        prog = f"{_n(r0.done)}/{_n(r0.total) if r0.total else '?'} {unit}" + (" each" if n > 1 else "")
+        rates = [r.rate for r in rs if r.rate]
+        rate = min(rates) if rates else None
+        tail = ""
+        if rate:
+            tail = f", {_n(rate)} {unit}/s" + (" a run" if n > 1 else "")
+            if r0.total:
+                tail += f", ETA {_eta(max(r0.total - r0.done, 0) / rate)}"
+        return f"{head}: {prog}{tail}"
 
     def run_finished(self, run, status: str, reason: str | None) -> None:
+        self._active.get(run.stage, set()).discard(run.key)
+        self._runs.pop(run.key, None)
         self._w(f"[{run.stage}] {run.key} {status}" + (f": {reason}" if reason else ""))
 
     def message(self, s: str) -> None:
@@ -106,7 +181,8 @@ class RichReporter(PlainReporter):
 
         class Speed(ProgressColumn):
             def render(self, task):
-                return Text(f"{task.speed:.1f} steps/s" if task.speed else "", style="cyan")
+                rate = task.fields.get("rate") or task.speed
+                return Text(f"{_n(rate)} {task.fields.get('unit', 'steps')}/s" if rate else "", style="cyan")
 
         self.console = Console(file=stream)
         self.prog = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), Speed(),
@@ -114,6 +190,7 @@ class RichReporter(PlainReporter):
         self.prog.start()
         self._stage_task: dict[str, int] = {}
         self._run_task: dict[str, int] = {}
+        self._run_label: dict[str, str] = {}
 
     def _w(self, s: str) -> None:
         self.console.print(s, highlight=False, markup=False)
@@ -128,12 +205,17 @@ class RichReporter(PlainReporter):
                 self.prog.update(self._stage_task[sp.name], total=max(n, 1), completed=done)
 
     def run_started(self, run) -> None:
-        self._run_task[run.key] = self.prog.add_task(f"  {run.stage} {run.key[:8]} {run.condition} s{run.seed}", total=None)
+        label = f"  {run.stage} {run.key[:8]} {run.condition} s{run.seed}"
+        self._run_label[run.key] = label
+        self._run_task[run.key] = self.prog.add_task(f"{label} · starting", total=None)
 
     def run_progress(self, run, done, total, info) -> None:
         tid = self._run_task.get(run.key)
         if tid is not None:
-            self.prog.update(tid, completed=done, total=total)
+            phase = _phase_of(info, done)
+            rate = info.get("sps") if isinstance(info.get("sps"), (int, float)) else None
+            self.prog.update(tid, completed=done, total=total, description=f"{self._run_label[run.key]} · {phase}",
+                             rate=rate, unit=str(info.get("unit", "steps")))
 
     def run_finished(self, run, status, reason) -> None:
         tid = self._run_task.pop(run.key, None)

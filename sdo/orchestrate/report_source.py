@@ -55,7 +55,7 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
             if res:
                 for k in ("total_timesteps", "eval_return", "eval_episode_length", "eval_episodes",
                           "zero_action_return", "zero_action_episode_length",
-                          "train_mimic_return_final", "wall_s", "sps", "device"):
+                          "train_mimic_return_final", "train_sdo_bonus_final", "wall_s", "sps", "device"):
                     if k in res:
                         row[k] = res[k]
                 if res.get("device"):
@@ -94,6 +94,25 @@ def _settings(plan, store: RunStore | None = None) -> dict | None:
                         break
             return {"ppo": cfg.get("ppo", {}), "sdo": sdo, "env": env, "eval": cfg.get("eval", {})}
     return None
+
+
+def stage_rows(plan, store: RunStore) -> list[dict]:
+    """One row per stage: what finished, the locked values, and the stage's wall time (from the first
+    run's start to the last run's end, as the store recorded them)."""
+    from .tracking import stage_window
+
+    out = []
+    for sp in plan.stages.values():
+        c: dict[str, int] = {}
+        for r in sp.runs:
+            c[r.status] = c.get(r.status, 0) + 1
+        t0, t1 = stage_window(sp, store)
+        locked = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                           for k, v in sorted((sp.lock or {}).get("locked", {}).items()))
+        out.append({"stage": sp.name, "kind": sp.kind, "status": sp.status, "runs": len(sp.runs),
+                    "done": c.get("done", 0), "failed": c.get("failed", 0), "locked": locked,
+                    "wall_s": round(t1 - t0, 1) if t0 is not None and t1 is not None else None})
+    return out
 
 
 def _lock(plan) -> dict | None:
@@ -141,6 +160,13 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
     except SpecError as e:  # one line, exit 2 in the CLI (no traceback)
         raise ValueError(str(e)) from None
     plan = _plan_for_store(study, rs)
+    if not any(r.key and rs.run(r.key).exists() for r in plan.runs):
+        from analysis.report import NothingToReport
+
+        sets = "".join(f" --set {o}" for o in overrides)
+        store_arg = "" if store in (None, "runs") else f" --store {store}"
+        raise NothingToReport(f"{spec_path}: the store {rs.root}/ holds no run of study '{study.name}' with these "
+                              f"settings; run `sdo-run {spec_path}{store_arg}{sets}` first")
     rows, curves, extra = _run_rows(plan, rs)
     spearman = roles = None
     cal = extra["calibration"]
@@ -154,7 +180,8 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
     tables = StudyTables(
         runs=pd.DataFrame(rows) if rows else None,
         curves=pd.DataFrame(curves) if curves else None,
-        spearman=spearman, lock=_lock(plan), roles=roles, settings=_settings(plan, rs))
+        spearman=spearman, lock=_lock(plan), roles=roles, settings=_settings(plan, rs),
+        stages=pd.DataFrame(stage_rows(plan, rs)))
     provenance = {
         "study": study.name, "spec": str(spec_path), "spec_hash": study.spec_hash(),
         "code_version": plan.code_version, "git_sha": git_sha(), "packages": _versions(),

@@ -32,6 +32,7 @@ class StudyResult:
     interrupted: bool = False
     failed: list[str] = field(default_factory=list)
     tracking_uri: str | None = None
+    headline: object | None = None  # analysis.headline.Headline, printed last
 
 
 def ray_available() -> bool:
@@ -44,6 +45,11 @@ def _check_registry(plan: Plan, modules: list[str]) -> None:
     for sp in plan.stages.values():
         if any(r.status not in ("done", "frozen") for r in sp.runs) or (sp.kind == "validation" and sp.lock is None):
             get_stage(sp.kind, modules)
+
+
+def _has_work(plan: Plan, retry_failed: bool) -> bool:
+    return any(r.status not in ("done", "frozen") and (retry_failed or r.status != "failed") for r in plan.runs) \
+        or any(sp.ready_to_lock and sp.lock is None for sp in plan.stages.values())
 
 
 def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str, ...] = (), store: str | os.PathLike = "runs",
@@ -70,6 +76,8 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     _check_registry(plan, modules)
     if executor == "auto":
         executor = "ray" if (ray_address or ray_available()) else "inprocess"
+    if executor == "ray" and not _has_work(plan, retry_failed):
+        executor = "inprocess"  # nothing left to run: no Ray instance to start or join
     if executor == "ray":
         ex = RayExecutor(modules, address=ray_address, init_kwargs=ray_init)
     elif executor == "inprocess":
@@ -247,34 +255,23 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     failed = [r.key for r in plan.runs if r.status in ("failed", "blocked") and r.key]
     stuck = [sp.name for sp in plan.stages.values() if sp.status not in ("done", "frozen")]
     interrupted = stop.is_set()
-    report_line = None
-    if report and not interrupted:
-        report_line = _build_report(spec_path, overrides, st, report_dir)
+    outcome = None
+    if not interrupted:  # the report (when asked) and the headline, printed last, logged on the parents
+        from .headline import study_outcome
+
+        outcome = study_outcome(spec_path, overrides, st, report=report, report_dir=report_dir,
+                                tracker=None if sync_error else tracker, stream=stream)
     stream.write(f"results: {st.root}\n")
-    if report_line:
-        stream.write(report_line + "\n")
+    if outcome is not None and outcome.report_line:
+        stream.write(outcome.report_line + "\n")
     if tracking_uri:
         stream.write(f"MLflow: experiment '{study.name}' at {tracking_uri}; open it with "
                      f"`mlflow ui --backend-store-uri {tracking_uri}`\n")
+    if outcome is not None and outcome.headline is not None:
+        stream.write("\n" + outcome.headline.text())
     code = EXIT_INTERRUPTED if interrupted else (EXIT_FAILED if failed or stuck else EXIT_OK)
-    return StudyResult(plan, code, interrupted, failed, tracking_uri)
-
-
-def _build_report(spec_path, overrides, st: RunStore, report_dir) -> str:
-    """Build the study report; return the one line to print (where it is, or why it is not there).
-
-    ``analysis`` (pandas, matplotlib) is imported here only, so the engine stays import-light."""
-    hint = f"sdo-report {spec_path} --store {st.root}" + "".join(f" --set {o}" for o in overrides or ())
-    try:
-        from analysis.report import build_report_from_spec
-
-        res = build_report_from_spec(str(spec_path), out_dir=report_dir, store=str(st.root),
-                                     overrides=list(overrides or ()))
-    except Exception as e:  # noqa: BLE001 - the runs are done and safe in the store; the report is extra
-        msg = str(e).strip().splitlines()[0][:300] if str(e).strip() else ""
-        return f"report: not built ({type(e).__name__}{': ' + msg if msg else ''}); later: {hint}"
-    n_missing = len(res.missing)
-    return (f"report: {res.index_html}" + (f" ({n_missing} item(s) missing, listed on the page)" if n_missing else ""))
+    return StudyResult(plan, code, interrupted, failed, tracking_uri,
+                       headline=outcome.headline if outcome is not None else None)
 
 
 def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite:///mlflow.db", only=None) -> int:

@@ -2,10 +2,19 @@
 
 One experiment per study; a parent run per stage (tag ``sdo.stage``, ``sdo.role=stage``) and a
 child run per run (``mlflow.parentRunId``), tagged ``sdo.stage, sdo.kind, sdo.condition, sdo.seed,
-sdo.run_key, sdo.git_sha, sdo.spec_hash, sdo.code_version``. Params: the flattened resolved config
-plus the swept values. Metrics (with steps) from ``metrics.jsonl`` with ``log_batch``. Artifacts:
-the resolved spec (stage parent run), results.json, config.json and the artifacts a stage marked
-``log=True``.
+sdo.run_key, sdo.git_sha, sdo.spec_hash, sdo.code_version`` and, for filtering in the UI
+(``tags.stage = 'formal' and tags.condition = 'sdo'``), plain ``stage, kind, condition, seed,
+backend`` (``device`` once done). A run is named ``stage/condition/s<seed>[/swept values]/<run key>``.
+Params: the flattened resolved config plus the swept values. Metrics (with steps) from
+``metrics.jsonl`` with ``log_batch``. Artifacts: the resolved spec (stage parent run), results.json,
+config.json and the artifacts a stage marked ``log=True``.
+
+A stage parent run spans its runs (first start to last end, from the store's ``status.json``) and
+carries the stage's summary metrics (``summary.*``: runs done / failed, wall time, mean eval return and
+zero-torque ratio per condition, the paired difference, the SDO bonus) and, as its description
+(``mlflow.note.content``), the study headline's lines about that stage. The study report (index.html,
+headline.txt, tables, figures) is logged under ``report/`` on the parent run of the formal stage (the
+last stage where there is none).
 
 Sync is idempotent: the MLflow run id lives in the run dir (``mlflow.json``, keyed by tracking URI),
 a run is looked up by its ``sdo.run_key`` tag before one is created (so a crash between create and
@@ -35,6 +44,92 @@ def flatten(d: Any, prefix: str = "") -> dict[str, str]:
         return out
     v = d if isinstance(d, str) else json.dumps(d)
     out[prefix[:-1]] = v if len(v) <= _MAX_PARAM else v[: _MAX_PARAM - 3] + "..."
+    return out
+
+
+def stage_window(sp: StagePlan, store: RunStore) -> tuple[float | None, float | None]:
+    """(first start, last end) of a stage's runs as the store recorded them (unix seconds)."""
+    t0 = t1 = None
+    for r in sp.runs:
+        if not r.key:
+            continue
+        st = store.run(r.key).status() or {}
+        a = st.get("started", st.get("created"))
+        b = st.get("finished")
+        if isinstance(a, (int, float)):
+            t0 = a if t0 is None else min(t0, a)
+        if isinstance(b, (int, float)):
+            t1 = b if t1 is None else max(t1, b)
+    return t0, t1
+
+
+def _fmt_param(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def run_name(r: PlannedRun) -> str:
+    """``formal/sdo/s0/<key>``; a sweep cell also names its values (``validation/sdo/s0/tau_distance=0.5/<key>``)."""
+    cell = ",".join(f"{k}={_fmt_param(v)}" for k, v in sorted((r.params or {}).items()))
+    rnd = f"r{r.round}" if r.round else ""
+    return "/".join(x for x in (r.stage, r.condition, f"s{r.seed}", rnd, cell, r.key) if x)
+
+
+CONTROL_KINDS = ("validation", "diagnostic", "formal")
+
+
+def stage_summary(sp: StagePlan, store: RunStore) -> dict[str, float]:
+    """The ``summary.*`` metrics of a stage parent run, from its finished runs' results."""
+    import math
+
+    out: dict[str, float] = {}
+    done = [r for r in sp.runs if r.key and r.status == "done"]
+    out["summary.runs"] = float(len(sp.runs))
+    out["summary.runs_done"] = float(len(done))
+    out["summary.runs_failed"] = float(sum(r.status == "failed" for r in sp.runs))
+    t0, t1 = stage_window(sp, store)
+    if t0 is not None and t1 is not None:
+        out["summary.wall_s"] = float(t1 - t0)
+    res = {r.key: (store.run(r.key).results() or {}) for r in done}
+
+    def num(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(float(x))
+
+    if sp.kind not in CONTROL_KINDS:
+        if len(done) == 1:
+            for k, v in res[done[0].key].items():
+                if num(v):
+                    out[f"summary.{k}"] = float(v)
+        return out
+    by_cond: dict[str, list[dict]] = {}
+    for r in done:
+        by_cond.setdefault(r.condition or "-", []).append(res[r.key])
+    for cond, rows in by_cond.items():
+        ev = [x["eval_return"] for x in rows if num(x.get("eval_return"))]
+        if ev:
+            out[f"summary.eval_return.{cond}"] = sum(ev) / len(ev)
+        el = [x["eval_episode_length"] for x in rows if num(x.get("eval_episode_length"))]
+        if el:
+            out[f"summary.eval_episode_length.{cond}"] = sum(el) / len(el)
+        ratios = [x["eval_return"] / x["zero_action_return"] for x in rows
+                  if num(x.get("eval_return")) and num(x.get("zero_action_return")) and x["zero_action_return"] != 0]
+        if ratios:
+            out[f"summary.zero_torque_ratio.{cond}"] = sum(ratios) / len(ratios)
+            out[f"summary.zero_torque_ratio_min.{cond}"] = min(ratios)
+        bon = [abs(x["train_sdo_bonus_final"]) for x in rows if num(x.get("train_sdo_bonus_final"))]
+        if bon and cond != "baseline":
+            out[f"summary.sdo_bonus_final.{cond}"] = sum(bon) / len(bon)
+    if sp.kind == "formal":
+        arms: dict[str, dict[int, float]] = {}
+        for r in done:
+            v = res[r.key].get("eval_return")
+            if num(v):
+                arms.setdefault(r.condition, {})[r.seed] = float(v)
+        seeds = sorted(set(arms.get("baseline", {})) & set(arms.get("sdo", {})))
+        if seeds:
+            d = [arms["sdo"][s] - arms["baseline"][s] for s in seeds]
+            out["summary.paired.n"] = float(len(d))
+            out["summary.paired.mean_diff"] = sum(d) / len(d)
+            out["summary.paired.seeds_up"] = float(sum(x > 0 for x in d))
     return out
 
 
@@ -88,9 +183,11 @@ class Tracker:
         if found:
             run_id = found[0].info.run_id
         else:
-            run = self.client.create_run(self.exp_id, run_name=sp.name, tags={
-                **self._common_tags(), "sdo.stage": sp.name, "sdo.kind": sp.kind, "sdo.role": "stage",
-                "sdo.stage_run": sp.name})
+            t0, _ = stage_window(sp, self.store)
+            run = self.client.create_run(self.exp_id, run_name=sp.name, start_time=int(t0 * 1000) if t0 else None,
+                                         tags={**self._common_tags(), "sdo.stage": sp.name, "sdo.kind": sp.kind,
+                                               "sdo.role": "stage", "sdo.stage_run": sp.name, "stage": sp.name,
+                                               "kind": sp.kind})
             run_id = run.info.run_id
         tags = self.client.get_run(run_id).data.tags
         spec_hash = self.plan.study.spec_hash()
@@ -107,14 +204,49 @@ class Tracker:
         return run_id
 
     def finish_parent(self, sp: StagePlan) -> None:
+        from mlflow.entities import Metric, RunTag
+
         run_id = self.parent(sp)
         if sp.lock is not None:
-            from mlflow.entities import RunTag
-
             self.client.log_batch(run_id, tags=[RunTag(f"sdo.locked.{k}", str(v)) for k, v in sp.lock["locked"].items()])
+        summary = stage_summary(sp, self.store)
+        if summary:  # step 0, same values on a re-sync: the latest value is what the UI shows
+            ts = int(time.time() * 1000)
+            self.client.log_batch(run_id, metrics=[Metric(k, v, ts, 0) for k, v in sorted(summary.items())])
         status = {"done": "FINISHED", "frozen": "FINISHED", "failed": "FAILED"}.get(sp.status)
         if status:
-            self.client.set_terminated(run_id, status)
+            _, t1 = stage_window(sp, self.store)
+            self.client.set_terminated(run_id, status, end_time=int(t1 * 1000) if t1 else None)
+
+    # -- the study's outcome: headline and report
+    def _report_parent(self) -> str | None:
+        stages = list(self.plan.stages.values())
+        if not stages:
+            return None
+        formal = [sp for sp in stages if sp.kind == "formal"]
+        return self.parent((formal or stages)[-1])
+
+    def log_headline(self, headline) -> None:
+        """The headline's lines about each stage as that stage parent's description; the whole
+        headline on the report's parent run (description and ``headline.txt``)."""
+        report_run = self._report_parent()
+        for sp in self.plan.stages.values():
+            lines = list(headline.per_stage.get(sp.name, []))
+            run_id = self.parent(sp)
+            if run_id == report_run:
+                lines = headline.lines
+            if lines:
+                self.client.set_tag(run_id, "mlflow.note.content", "\n".join(lines))
+        if report_run:
+            self.client.log_text(report_run, headline.text(), "headline.txt")
+
+    def log_report(self, report_dir: str | Path) -> None:
+        """The built report (index.html, headline, tables, figures) under ``report/`` of the study."""
+        run_id = self._report_parent()
+        d = Path(report_dir)
+        if run_id and d.is_dir():
+            self.client.log_artifacts(run_id, str(d), artifact_path="report")
+            self.client.set_tag(run_id, "sdo.report", str(d))
 
     # -- one run
     def _meta_path(self, key: str) -> Path:
@@ -145,11 +277,16 @@ class Tracker:
             else:
                 parent = self.parent(self.plan.stages[r.stage])
                 tags = {**self._common_tags(), "sdo.stage": r.stage, "sdo.kind": r.kind, "sdo.condition": r.condition,
-                        "sdo.seed": str(r.seed), "sdo.run_key": r.key, "sdo.role": "run", "mlflow.parentRunId": parent}
+                        "sdo.seed": str(r.seed), "sdo.run_key": r.key, "sdo.role": "run", "mlflow.parentRunId": parent,
+                        "stage": r.stage, "kind": r.kind, "condition": r.condition or "-", "seed": str(r.seed)}
+                if r.kind in CONTROL_KINDS:  # the physics implementation the run's env steps with
+                    tags["backend"] = str(((r.config or {}).get("env") or {}).get("backend") or "jax")
                 if r.round is not None:
                     tags["sdo.round"] = str(r.round)
-                name = "/".join(x for x in (r.stage, r.condition, f"s{r.seed}", r.key[:8]) if x)
-                run = self.client.create_run(self.exp_id, run_name=name, tags=tags)
+                st0 = rd.status() or {}
+                t_start = st0.get("started", st0.get("created"))
+                run = self.client.create_run(self.exp_id, run_name=run_name(r), tags=tags,
+                                             start_time=int(t_start * 1000) if isinstance(t_start, (int, float)) else None)
                 m = {"run_id": run.info.run_id, "synced": {}, "pending": False}
             self._save_meta(r.key, m)
         run_id = m["run_id"]
@@ -209,13 +346,18 @@ class Tracker:
                 if scalars and "result" not in m:
                     self.client.log_batch(run_id, metrics=scalars)
                     m["result"] = True
-                self.client.log_batch(run_id, tags=[RunTag("sdo.status", "done"),
-                                                    RunTag("sdo.attempts", str(st.get("attempts", 1)))])
-                self.client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED))
+                done_tags = [RunTag("sdo.status", "done"), RunTag("sdo.attempts", str(st.get("attempts", 1)))]
+                if res.get("device"):
+                    done_tags.append(RunTag("device", str(res["device"])))
+                self.client.log_batch(run_id, tags=done_tags)
+                fin = st.get("finished")
+                self.client.set_terminated(run_id, RunStatus.to_string(RunStatus.FINISHED),
+                                           end_time=int(fin * 1000) if isinstance(fin, (int, float)) else None)
             elif state == "failed":
                 self.client.log_batch(run_id, tags=[RunTag("sdo.status", "failed"),
                                                     RunTag("sdo.failure_reason", str(st.get("reason", ""))[:5000])])
-                self.client.set_terminated(run_id, "FAILED")
+                fin = st.get("finished")
+                self.client.set_terminated(run_id, "FAILED", end_time=int(fin * 1000) if isinstance(fin, (int, float)) else None)
             elif state == "partial":
                 self.client.set_tag(run_id, "sdo.status", "partial")
                 self.client.set_terminated(run_id, "KILLED")

@@ -1,0 +1,213 @@
+"""The few lines a person reads first: what each stage finished, the paired formal result, the
+policies against a zero-torque policy, the SDO bonus, and whether the budget can show the paper's
+effect at all.
+
+``sdo-run`` prints them at the end, ``sdo-report`` puts them at the top of ``index.html`` (and in
+``headline.txt``), and the driver logs them on the stage parent runs in MLflow. Everything comes
+from :class:`analysis.report.StudyTables` (pandas / scipy only, no JAX, no engine import).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import pandas as pd
+
+# What the paper reports for its formal study (Sec. 5.3, Table 5): the budget and the effect it found.
+PAPER = {"total_timesteps": 300_000_000, "seeds": 5, "mean_diff": 0.4795, "relative_pct": 2.92, "dz": 1.381}
+# A bonus whose mean magnitude at the end of training is below this is numerically zero next to a
+# MimicReward of order 1 per step: the sdo arm then trains like the baseline.
+BONUS_ZERO = 1e-6
+# The issue's goal for a policy that visibly learned: its return is at least this multiple of the
+# zero-torque policy's on the same starts.
+LEARNED_RATIO = 1.3
+
+
+@dataclass
+class Headline:
+    lines: list[str]
+    # per stage name: the stage's own line(s), for that stage's MLflow parent run
+    per_stage: dict[str, list[str]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def text(self) -> str:
+        return "\n".join(self.lines) + "\n"
+
+
+def _num(x: Any) -> float | None:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _g(v: float) -> str:
+    return f"{v:,.0f}" if abs(v) >= 1000 else f"{v:.3g}"
+
+
+def _steps(v: float) -> str:
+    if v >= 1e6:
+        return f"{v / 1e6:.3g}M"
+    return f"{v:,.0f}"
+
+
+def _stage_line(row: Mapping[str, Any]) -> str:
+    runs, done, failed = int(row.get("runs", 0)), int(row.get("done", 0)), int(row.get("failed", 0))
+    s = f"{row['stage']} {row.get('status', '?')} ({done}/{runs} runs"
+    if failed:
+        s += f", {failed} failed"
+    wall = _num(row.get("wall_s"))
+    if wall is not None:
+        s += f", {wall:.0f} s"
+    s += ")"
+    if row.get("locked"):
+        s += f", locked {row['locked']}"
+    return s
+
+
+def _paired(formal: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, list] | None:
+    if formal.empty:
+        return None
+    wide = formal.pivot_table(index="seed", columns="condition", values="eval_return", aggfunc="first")
+    if not {"baseline", "sdo"} <= set(wide.columns):
+        return None
+    wide = wide[["baseline", "sdo"]].dropna()
+    if len(wide) == 0:
+        return None
+    return wide["baseline"].to_numpy(float), wide["sdo"].to_numpy(float), list(wide.index)
+
+
+def _t_ci(d: np.ndarray, alpha: float = 0.05) -> tuple[float | None, float | None, float | None]:
+    from scipy import stats
+
+    if len(d) < 2:
+        return None, None, None
+    sd = float(np.std(d, ddof=1))
+    if sd == 0:
+        m = float(np.mean(d))
+        return m, m, (1.0 if m == 0 else 0.0)
+    se = sd / math.sqrt(len(d))
+    t = stats.t.ppf(1 - alpha / 2, len(d) - 1)
+    p = float(2 * stats.t.sf(abs(float(np.mean(d))) / se, len(d) - 1))
+    return float(np.mean(d) - t * se), float(np.mean(d) + t * se), p
+
+
+def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) -> Headline:
+    """The headline of a study from its tables (``paired``: the report's ``paired.json``, when built,
+    so that the page and the headline quote the same numbers)."""
+    lines: list[str] = [f"{study}: what this run found"]
+    per_stage: dict[str, list[str]] = {}
+    warnings: list[str] = []
+    st = getattr(tables, "stages", None)
+    if st is not None and len(st):
+        parts = []
+        for _, row in st.iterrows():
+            ln = _stage_line(row)
+            parts.append(ln)
+            per_stage.setdefault(str(row["stage"]), []).append(ln)
+        lines.append("stages: " + "; ".join(parts))
+    runs = tables.runs if tables.runs is not None else pd.DataFrame()
+    if len(runs) and "eval_return" in runs.columns:
+        runs = runs.copy()
+        runs["eval_return"] = pd.to_numeric(runs["eval_return"], errors="coerce")
+        ok = runs["eval_return"].notna()
+        if "status" in runs.columns:
+            ok &= runs["status"].astype(str).str.lower().eq("done") | runs["status"].isna()
+        runs = runs[ok]
+    kinds = runs["kind"].astype(str) if "kind" in runs.columns else pd.Series(dtype=str)
+
+    # ---- the paired formal result
+    formal = runs[kinds == "formal"] if len(runs) else runs
+    fstage = str(formal["stage"].iloc[0]) if len(formal) else "formal"
+    got = _paired(formal) if len(formal) else None
+    n_pairs = 0
+    if got is None:
+        ln = "paired result: not available (no finished baseline/sdo pair in the formal stage)"
+    else:
+        b, t, seeds = got
+        d = t - b
+        n_pairs = len(d)
+        comp = ((paired or {}).get("comparisons") or {}).get("return") if paired and paired.get("available") else None
+        if comp and comp.get("n") == n_pairs:
+            lo, hi, p = comp.get("ci_low"), comp.get("ci_high"), comp.get("t_pvalue")
+        else:
+            lo, hi, p = _t_ci(d)
+        rel = 100.0 * float(np.mean(d)) / abs(float(np.mean(b))) if np.mean(b) != 0 else None
+        ln = (f"paired result ({fstage}, sdo - baseline, eval return, {n_pairs} seeds): mean diff "
+              f"{np.mean(d):+.4g}" + (f" ({rel:+.2f} %)" if rel is not None else ""))
+        if lo is not None and hi is not None:
+            ln += f", 95 % CI [{lo:+.4g}, {hi:+.4g}]"
+        if p is not None:
+            ln += f", t p = {p:.3g}"
+        ln += f"; seeds up {int(np.sum(d > 0))}/{n_pairs}"
+        if np.sum(d == 0):
+            ln += f" ({int(np.sum(d == 0))} identical)"
+    lines.append(ln)
+    per_stage.setdefault(fstage, []).append(ln)
+
+    # ---- policies against zero torque, per stage and condition
+    zparts = []
+    below = []
+    if len(runs) and "zero_action_return" in runs.columns:
+        z = runs.assign(zero_action_return=pd.to_numeric(runs["zero_action_return"], errors="coerce"))
+        z = z.dropna(subset=["zero_action_return"])
+        for (stage, cond), g in z.groupby(["stage", "condition"], sort=False):
+            ratio = g["eval_return"].to_numpy(float) / g["zero_action_return"].to_numpy(float)
+            ratio = ratio[np.isfinite(ratio)]
+            if not len(ratio):
+                continue
+            part = f"{stage} {cond} {np.mean(ratio):.2f}x (min {np.min(ratio):.2f}x, {int(np.sum(ratio > 1))}/{len(ratio)} above)"
+            zparts.append(part)
+            per_stage.setdefault(str(stage), []).append(f"policies vs zero torque: {part}")
+            if str(g["kind"].iloc[0]) == "formal" and np.min(ratio) < LEARNED_RATIO:
+                below.append(f"{cond} {np.min(ratio):.2f}x")
+    if zparts:
+        lines.append("policies vs zero torque (eval return ratio): " + "; ".join(zparts))
+    if below:
+        warnings.append(f"warning: formal policies do not clearly beat a zero-torque policy (goal >= {LEARNED_RATIO}x on "
+                        f"every seed; lowest {', '.join(below)}): they have not learned to track the reference yet")
+
+    # ---- the SDO bonus
+    if len(runs) and "train_sdo_bonus_final" in runs.columns:
+        sdo_runs = runs[(runs["condition"].astype(str) == "sdo")]
+        bon = pd.to_numeric(sdo_runs["train_sdo_bonus_final"], errors="coerce").dropna().abs()
+        if len(bon):
+            ln = f"sdo bonus at the end of training: mean {bon.mean():.3g} per step over {len(bon)} sdo runs"
+            lines.append(ln)
+            if bon.max() < BONUS_ZERO:
+                warnings.append(f"warning: the sdo bonus is numerically zero (< {BONUS_ZERO:g} per step): the sdo "
+                                "arm trained like the baseline, so the paired difference says nothing about SDO")
+
+    # ---- can this budget show the paper's effect?
+    if len(formal):
+        steps = pd.to_numeric(formal.get("total_timesteps"), errors="coerce").dropna()
+        steps_v = float(steps.median()) if len(steps) else None
+        short = []
+        if steps_v is not None and steps_v < PAPER["total_timesteps"]:
+            short.append(f"{_steps(steps_v)} of the paper's {_steps(PAPER['total_timesteps'])} env-steps a run")
+        if n_pairs and n_pairs < PAPER["seeds"]:
+            short.append(f"{n_pairs} of its {PAPER['seeds']} paired seeds")
+        if short:
+            msg = (f"warning: budget below what the paper's effect needs ({'; '.join(short)}; the paper found "
+                   f"+{PAPER['mean_diff']} return, +{PAPER['relative_pct']} %, d_z {PAPER['dz']}")
+            if n_pairs >= 2:
+                from analysis.stats import min_detectable_dz
+
+                mdz = min_detectable_dz(n_pairs)
+                msg += f"; {n_pairs} seeds detect only d_z >= {mdz:.2g} at 80 % power"
+            warnings.append(msg + "): not evidence about SDO; the full study is experiments/formal.yaml")
+    lines += warnings
+    for w in warnings:
+        per_stage.setdefault(fstage, []).append(w)
+    return Headline(lines=lines, per_stage=per_stage, warnings=warnings)
+
+
+def headline_html(h: Headline) -> str:
+    import html
+
+    e = html.escape
+    items = "".join(f"<li class='{'warn' if ln.startswith('warning:') else ''}'>{e(ln)}</li>" for ln in h.lines[1:])
+    return f"<div class='headline'><h2>{e(h.lines[0])}</h2><ul>{items}</ul></div>"
