@@ -44,10 +44,6 @@ def _num(x: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _g(v: float) -> str:
-    return f"{v:,.0f}" if abs(v) >= 1000 else f"{v:.3g}"
-
-
 def _steps(v: float) -> str:
     if v >= 1e6:
         return f"{v / 1e6:.3g}M"
@@ -183,8 +179,10 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) 
 
     # ---- can this budget show the paper's effect?
     if len(formal):
-        steps = pd.to_numeric(formal.get("total_timesteps"), errors="coerce").dropna()
-        steps_v = float(steps.median()) if len(steps) else None
+        steps_v = None
+        if "total_timesteps" in formal.columns:
+            steps = pd.to_numeric(formal["total_timesteps"], errors="coerce").dropna()
+            steps_v = float(steps.median()) if len(steps) else None
         short = []
         if steps_v is not None and steps_v < PAPER["total_timesteps"]:
             short.append(f"{_steps(steps_v)} of the paper's {_steps(PAPER['total_timesteps'])} env-steps a run")
