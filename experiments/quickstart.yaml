@@ -1,7 +1,7 @@
 # The whole SDO pipeline at toy scale, on the real DeepMimic corpus, on a laptop CPU in minutes:
 # dataset -> predictor pretraining -> expert calibration (+ priors, energy-error table) ->
 # a two-cell validation sweep (3 seeds) that locks the SDO values -> the ungated diagnostic
-# (baseline / ungated / sdo) -> a paired formal comparison (baseline vs sdo, 2 seeds).
+# (baseline / ungated / sdo, 2 seeds) -> a paired formal comparison (baseline vs sdo, 3 seeds).
 # The full study is experiments/formal.yaml (same stages, the paper's settings).
 study: quickstart
 stages:

@@ -1,8 +1,11 @@
 """The quickstart end to end, through the real ``sdo-run`` CLI (issue 7, points 2 and 3).
 
 One uninterrupted run of ``experiments/quickstart.yaml`` (the whole real pipeline at toy scale) is the
-reference: exit 0, one MLflow experiment with a parent run per stage and one child run per run key, the
-report under ``reports/quickstart/`` and the closing lines naming it and the MLflow UI command.
+reference: run as a newcomer runs it — ``sdo-run experiments/quickstart.yaml`` from the root of a
+checkout (a git copy of this working tree), default store, MLflow and report paths, output to a pipe —
+it exits 0, leaves ``git status --porcelain`` empty, writes one MLflow experiment with a parent run per
+stage and one child run per run key, the report under ``reports/quickstart/``, a short log whose closing
+lines name the report and the MLflow UI command and end with the headline.
 
 A second store is SIGKILLed while a diagnostic run is half-way (a checkpoint on disk, validation done)
 and the same command is run again: finished runs are not run again, the interrupted runs resume from
@@ -18,6 +21,7 @@ import math
 import os
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -60,13 +64,34 @@ def _uri(d: Path) -> str:
     return f"sqlite:///{d / 'mlflow.db'}"
 
 
-def _run_to_end(d: Path, log_name: str) -> tuple[subprocess.CompletedProcess, float]:
+def _run_to_end(d: Path, log_name: str | Path, cmd: list[str] | None = None) -> tuple[subprocess.CompletedProcess, float]:
     t = time.monotonic()
-    with open(d / log_name, "w") as log:
-        r = subprocess.run(_cmd(d), cwd=d, env=_env(), stdout=log, stderr=subprocess.STDOUT, text=True,
+    log_path = d / log_name
+    with open(log_path, "w") as log:
+        r = subprocess.run(cmd or _cmd(d), cwd=d, env=_env(), stdout=log, stderr=subprocess.STDOUT, text=True,
                            timeout=RUN_TIMEOUT)
-    r.stdout = (d / log_name).read_text()
+    r.stdout = log_path.read_text()
     return r, time.monotonic() - t
+
+
+def _git(d: Path, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(d), *args], capture_output=True, text=True, check=True).stdout
+
+
+def _checkout_copy(d: Path) -> Path:
+    """A git repository holding this working tree's files (tracked and untracked-but-not-ignored, with
+    its .gitignore), committed: what a user's fresh clone looks like."""
+    files = _git(REPO, "ls-files", "-z", "--cached", "--others", "--exclude-standard").split("\0")
+    for f in files:
+        src = REPO / f
+        if f and src.is_file():
+            (d / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, d / f)
+    _git(d, "init", "-q")
+    _git(d, "add", "-A")
+    _git(d, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "checkout")
+    assert _git(d, "status", "--porcelain") == ""
+    return d
 
 
 def _tail(text: str, n: int = 40) -> str:
@@ -133,26 +158,66 @@ def _check_mlflow(d: Path, plan) -> dict[str, object]:
     return by_key
 
 
-def _check_closing_lines(out: str, d: Path) -> None:
-    lines = [ln for ln in out.splitlines() if ln.strip()]
-    assert lines[-2].startswith("report: reports/quickstart/index.html"), _tail(out)
-    assert f"mlflow ui --backend-store-uri {_uri(d)}" in lines[-1], _tail(out)
+def _check_closing_lines(out: str, d: Path, uri: str | None = None) -> list[str]:
+    """report line, MLflow line, then the headline (returned)."""
+    lines = out.splitlines()
+    i = max(k for k, ln in enumerate(lines) if ln == f"{STUDY}: what this run found")
+    assert lines[i - 1] == "", _tail(out)
+    assert lines[i - 3].startswith("report: reports/quickstart/index.html"), _tail(out)
+    assert f"mlflow ui --backend-store-uri {uri or _uri(d)}" in lines[i - 2], _tail(out)
+    head = lines[i:]
+    assert head[1].startswith("stages: data done (1/1 runs") and "formal done (6/6 runs" in head[1], head
+    assert any(ln.startswith("paired result (formal, sdo - baseline, eval return, 3 seeds): mean diff ") for ln in head)
+    assert any(ln.startswith("policies vs zero torque (eval return ratio): ") for ln in head), head
+    return head
 
 
 # ------------------------------------------------------------------------------------------ fixtures
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
-    d = tmp_path_factory.mktemp("quickstart_ref")
-    r, wall = _run_to_end(d, "run.log")
-    print(f"\nquickstart (uninterrupted): {wall:.0f} s")
+    d = _checkout_copy(tmp_path_factory.mktemp("quickstart_ref"))
+    log = tmp_path_factory.mktemp("quickstart_log")
+    r, wall = _run_to_end(d, log / "run.log", [sys.executable, "-m", "sdo.orchestrate.cli", "experiments/quickstart.yaml",
+                                          "--executor", "inprocess"])
+    print(f"\nquickstart (uninterrupted): {wall:.0f} s, {len(r.stdout.splitlines())} log lines")
     assert r.returncode == 0, _tail(r.stdout)
     return d, r.stdout, wall
 
 
 # -------------------------------------------------------------------------------------------- tests
+def test_checkout_stays_clean_and_the_log_is_short(reference):
+    """The newcomer's run wrote its store, MLflow database, artifacts and report into the checkout's
+    git-ignored places only; a report of a variant that did not run (formal runs of another budget) is put
+    aside instead of replacing the good report, and leaves the checkout clean too."""
+    d, out, _ = reference
+    assert (d / "runs").is_dir() and (d / "mlflow.db").is_file() and (d / "reports" / STUDY / "index.html").is_file()
+    assert _git(d, "status", "--porcelain", "--untracked-files=all") == ""
+    lines = out.splitlines()
+    assert len(lines) < 200, f"{len(lines)} lines"
+    assert "Failed to import warp" not in out and "Traceback" not in out
+    for phase in ("compiling", "training", "evaluating", "writing"):
+        assert any(f"] {phase}" in ln or ln.startswith(f"{phase}:") for ln in lines), phase
+    assert any("env-steps/s" in ln and "ETA" in ln for ln in lines)
+    good = (d / "reports" / STUDY / "paired.json").read_bytes()
+    r = subprocess.run([sys.executable, "-m", "analysis.cli", "experiments/quickstart.yaml", "--set",
+                        "formal.ppo.total_timesteps=8192"], cwd=d, env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "kept" in r.stdout.splitlines()[0] and (d / "reports" / f"{STUDY}.incomplete" / "index.html").is_file()
+    assert (d / "reports" / STUDY / "paired.json").read_bytes() == good
+    mode = stat.S_IMODE((d / "reports" / STUDY / "index.html").stat().st_mode)
+    assert mode & 0o044 == 0o044 & ~_umask(), oct(mode)
+    assert _git(d, "status", "--porcelain", "--untracked-files=all") == ""
+
+
+def _umask() -> int:
+    m = os.umask(0)
+    os.umask(m)
+    return m
+
+
 def test_uninterrupted_run(reference):
     d, out, _ = reference
-    _check_closing_lines(out, d)
+    _check_closing_lines(out, d, uri="sqlite:///mlflow.db")
     plan = _plan(d)
     assert all(r.status == "done" for r in plan.runs if r.key), [(r.stage, r.status) for r in plan.runs]
     assert all(sp.status in ("done", "frozen") for sp in plan.stages.values())

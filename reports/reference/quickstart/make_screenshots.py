@@ -1,8 +1,8 @@
-"""Screenshots for ``reports/quickstart/``: the report page and the MLflow UI, in headless Chromium.
+"""Screenshots for ``reports/reference/quickstart/``: the report page and the MLflow UI, in headless Chromium.
 
 Run from the repository root after ``sdo-run experiments/quickstart.yaml`` and ``sdo-report ...``::
 
-    /work/venv/bin/python reports/quickstart/make_screenshots.py
+    /work/venv/bin/python reports/reference/quickstart/make_screenshots.py
 
 It needs Debian's ``chromium`` (``apt-get install -y chromium``) and the venv's ``mlflow`` and
 ``websockets``. It starts ``mlflow ui`` on a free loopback port, drives Chromium through the DevTools
