@@ -219,8 +219,11 @@ class Tracker:
             self.client.set_terminated(run_id, status, end_time=int(t1 * 1000) if t1 else None)
 
     # -- the study's outcome: headline and report
+    def _has_runs(self, sp: StagePlan) -> bool:
+        return sp.name in self._parents or any(r.key and self.store.run(r.key).exists() for r in sp.runs)
+
     def _report_parent(self) -> str | None:
-        stages = list(self.plan.stages.values())
+        stages = [sp for sp in self.plan.stages.values() if self._has_runs(sp)]
         if not stages:
             return None
         formal = [sp for sp in stages if sp.kind == "formal"]
@@ -231,6 +234,8 @@ class Tracker:
         headline on the report's parent run (description and ``headline.txt``)."""
         report_run = self._report_parent()
         for sp in self.plan.stages.values():
+            if not self._has_runs(sp):  # no parent run for a stage that never ran
+                continue
             lines = list(headline.per_stage.get(sp.name, []))
             run_id = self.parent(sp)
             if run_id == report_run:
