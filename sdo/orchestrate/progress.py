@@ -98,6 +98,7 @@ class PlainReporter:
         self._last_t: dict[str, float] = {}
         self._last_line: dict[str, str] = {}
         self._last_phase: dict[str, str] = {}
+        self._last_done: dict[str, float] = {}
 
     def _w(self, s: str) -> None:
         self.stream.write(s + "\n")
@@ -136,6 +137,10 @@ class PlainReporter:
         line = self._stage_line(stage, phase)
         if line == self._last_line.get(stage):
             return
+        lead = min((self._runs[k].done for k in self._active.get(stage, ()) if self._runs[k].phase == phase), default=0.0)
+        if not new_phase and lead == self._last_done.get(stage):
+            return  # no run of the stage moved since its last line: a new rate alone is not news
+        self._last_done[stage] = lead
         self._last_t[stage], self._last_line[stage], self._last_phase[stage] = t, line, phase
         self._w(line)
 
