@@ -100,6 +100,7 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     modules = stage_modules(stages_modules)
     _check_registry(plan, modules)
     _check_backends(plan, spec_path, ray_address)
+    fresh_store = not st.root.exists()
     store_lock = _lock_store(st, plan, wait, stream)
     try:
         return _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, executor=executor,
@@ -107,6 +108,13 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
                            retry_failed=retry_failed, stream=stream, handle_sigint=handle_sigint,
                            sync_every=sync_every, report=report, report_dir=report_dir, redo=redo,
                            reuse_lock=reuse_lock)
+    except (SpecError, RegistryError, ExecutorError, EngineError):
+        # refused before anything ran: a store this call created holds only its lock file; leave
+        # nothing behind ("nothing half-written")
+        if fresh_store and store_lock is not None and [p.name for p in st.root.iterdir()] == [".lock"]:
+            (st.root / ".lock").unlink(missing_ok=True)
+            st.root.rmdir()
+        raise
     finally:
         if store_lock is not None:
             store_lock.release()
