@@ -233,7 +233,7 @@ def test_corrupt_newest_checkpoint_resumes_from_previous(tmp_path, calib_ref):
 def test_two_drivers_one_store(tmp_path):
     d = workdir(tmp_path)
     a = popen(d, "pipeline.yaml", "--executor", "inprocess", "--no-mlflow", "--only", "predictor",
-              SDO_FAKE_STEP_S="0.5")  # the predictor's 10 steps take 5 s
+              SDO_FAKE_STEP_S="4.0")  # the predictor's 10 steps take 40 s: the other drivers start well inside them, also on a busy machine
     k = keys_of(d)
     wait_for(lambda: RunStore(d / "runs").run(k["data"]).state() == "done")
     b = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--no-mlflow", "--only", "predictor")
@@ -242,7 +242,7 @@ def test_two_drivers_one_store(tmp_path):
     t0 = time.monotonic()
     c = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--no-mlflow", "--only", "predictor", "--wait")
     assert c.returncode == 0 and "waiting" in c.stdout, c.stdout + c.stderr
-    assert a.wait(timeout=60) == 0
+    assert a.wait(timeout=120) == 0
     assert time.monotonic() - t0 > 0.3
     store = RunStore(d / "runs")
     for stage in ("data", "predictor"):  # each ran once: no doubled metrics

@@ -42,17 +42,19 @@ SUBCOMMANDS = {
     "run": "(the default: `sdo-run SPEC`) run whatever the study still needs, then report and print the headline",
     "sync": "re-sync the run store into MLflow (after --no-mlflow, a server outage, or runs made elsewhere)",
     "status": "show every run's key, stage, condition, seed and status (done / partial / todo / waiting)",
+    "verify": "check every stored run of the spec (checksums of its files and artifacts) and list what is wrong",
 }
 DESCRIPTIONS = {
     "run": "Run a study spec: every stage's runs that are not done yet (resumable), then the report and "
            "a headline of what it found.",
     "sync": SUBCOMMANDS["sync"].capitalize() + ".",
     "status": SUBCOMMANDS["status"].capitalize() + ".",
+    "verify": SUBCOMMANDS["verify"].capitalize() + ".",
 }
 EPILOG = ("subcommands:\n" + "\n".join(f"  {k:<7} {v}" for k, v in SUBCOMMANDS.items()) +
-          "\n\n`sdo-run sync --help`, `sdo-run status --help`: their options.\n"
-          "exit codes: 0 done, 1 some run failed, 2 refused input (one line on stderr, nothing written), "
-          "130 interrupted (run the same command again to resume).")
+          "\n\n`sdo-run sync --help`, `sdo-run status --help`, `sdo-run verify --help`: their options.\n"
+          "exit codes: 0 done, 1 some run failed (verify: some check failed), 2 refused input (one line on "
+          "stderr, nothing written), 130 interrupted, 143 terminated (run the same command again to resume).")
 
 
 class _Parser(argparse.ArgumentParser):
