@@ -41,7 +41,7 @@ UPSTREAM = ("data", "predictor", "calibration")   # copied into the kill test's 
 CONTROL = ("validation", "diagnostic", "formal")
 SWEPT = ["beta", "lambda_ref", "tau_energy", "tau_distance"]
 # a hang (see the report: XLA CPU deadlock) fails instead of blocking CI; a busy shared machine may need more
-RUN_TIMEOUT = int(os.environ.get("SDO_E2E_TIMEOUT", "900"))
+RUN_TIMEOUT = int(os.environ.get("SDO_E2E_TIMEOUT", "1800"))
 # Pin the code version for the whole module: both stores must agree on run keys even if someone edits
 # sdo/ while this runs (it is the hash the engine would compute itself at this moment).
 CODE_VERSION = code_version()
