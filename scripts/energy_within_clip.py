@@ -12,11 +12,12 @@ prediction at every frame, so the horizon-1 association can be split by clip her
 
 For each clip and for all clips pooled, Spearman's rho of E_SDO (= E_lat + lambda_ref E_ref, Eq. 4),
 E_lat and E_ref against the composite error of the prior's target vs the reference state at t (the
-error of ``sdo.prior.analysis``), over the valid frames, with a percentile bootstrap CI; ``--windows``
+error of ``sdo.prior.analysis``), over the valid frames, with a percentile CI from the stage's
+moving-block bootstrap (blocks of ``bootstrap_block`` frames, the horizon M when 0, stratified by clip); ``--windows``
 keeps only the frames that start a full analysis window (those with 30 future frames after them, as
 in the stage's table), which makes the pooled row equal to its horizon-1 row (same bootstrap resamples
-and seed as the calibration run's config unless given). Frames of one
-clip are serially correlated, so the CIs (which resample frames independently) are too narrow.
+and seed as the calibration run's config unless given). The blocks keep the serial correlation of
+neighbouring frames inside a resample, so the CIs are not the too-narrow per-frame ones.
 """
 from __future__ import annotations
 
@@ -73,6 +74,7 @@ def main(argv=None) -> pd.DataFrame:
     pred_run = args.store / ccfg["inputs"]["predictor"][0]
     model = json.loads((pred_run / "config.json").read_text())["config"]["model"]
     n_hist, n_fut = int(model["n_hist"]), int(model["n_fut"])
+    block = int(cal.get("bootstrap_block") or 0) or n_fut  # the stage's moving-block bootstrap (block M when 0)
     dataset = args.dataset or args.store / ccfg["inputs"]["data"][0] / "artifacts" / "dataset.npz"
     if not Path(dataset).is_file():
         raise SystemExit(f"error: --dataset: {dataset} does not exist (give the study's dataset file)")
@@ -103,8 +105,10 @@ def main(argv=None) -> pd.DataFrame:
     groups = list(per_clip.items())
     pooled = ({k: np.concatenate([v[0][k] for _, v in groups]) for k in ("E_SDO", "E_lat", "E_ref")},
               np.concatenate([v[1] for _, v in groups]))
+    labels = np.asarray([name for name, (_, err) in groups for _ in range(len(err))], dtype=object)
     for clip, (en, err) in groups + [("pooled", pooled)]:
-        t = spearman_table(en, {1: err}, n_boot, seed)
+        g = labels if clip == "pooled" else labels[labels == clip]
+        t = spearman_table(en, {1: err}, n_boot, seed, groups=g, block=block)
         t.insert(0, "clip", clip)
         t["mean_error"] = float(np.mean(err))
         rows.append(t)
