@@ -351,7 +351,10 @@ def test_within_clip_script_reproduces_the_stage_table(reference):
         for col in ("rho", "ci_low", "ci_high", "n"):
             assert pooled.loc[e, col] == pytest.approx(want.loc[e, col], rel=1e-9, abs=1e-12), (e, col)
     clips = set(got["clip"]) - {"pooled"}
-    assert len(clips) == 2
+    from sdo.data.dataset import MotionDataset
+    ds = MotionDataset.load(d / "runs" / json.loads((d / "runs" / cal.key / "config.json").read_text())["inputs"]["data"][0]
+                            / "artifacts" / "dataset.npz")
+    assert clips == set(ds.roles["validation"]) and clips
     assert got[got["clip"].isin(clips)].groupby("energy")["n"].sum().eq(pooled["n"]).all()
 
 
