@@ -161,6 +161,13 @@ class Trainer:
 
     # ------------------------------------------------------------------ one update
     def update(self, runner: RunnerState, sdo: SDOParams, env_params: EnvParams | None = None):
+        """One PPO update: :meth:`rollout`, then :meth:`learn` on what it collected."""
+        carry, traj = self.rollout(runner, sdo, env_params)
+        return self.learn(runner, carry, traj)
+
+    def rollout(self, runner: RunnerState, sdo: SDOParams, env_params: EnvParams | None = None):
+        """``num_steps`` env steps of ``num_envs`` envs under the current policy (``lax.scan``):
+        ``(carry, traj)`` with ``carry = (params, env_state, obs_stats, ret_stats, ret_acc, rng)``."""
         cfg, env = self.cfg, self.env
         p = env.params if env_params is None else env_params
         act = _act(cfg)
@@ -194,9 +201,15 @@ class Trainer:
             return (params, nxt, obs_stats, ret_stats, ret_acc, rng), tr
 
         carry0 = (runner.params, runner.env_state, runner.obs_stats, runner.ret_stats, runner.ret_acc, runner.rng)
-        (params, env_state, obs_stats, ret_stats, ret_acc, rng), traj = jax.lax.scan(
-            env_step, carry0, None, length=cfg.num_steps)
+        return jax.lax.scan(env_step, carry0, None, length=cfg.num_steps)
 
+    def learn(self, runner: RunnerState, carry, traj):
+        """GAE and ``update_epochs`` x ``num_minibatches`` clipped-surrogate steps on a :meth:`rollout`'s
+        ``(carry, traj)``: ``(runner after the update, metrics)``."""
+        cfg = self.cfg
+        act = _act(cfg)
+        std = jnp.float32(cfg.action_std)
+        params, env_state, obs_stats, ret_stats, ret_acc, rng = carry
         last_obs = normalize_obs(obs_stats, env_state.obs) if cfg.normalize_obs else env_state.obs
         last_val = _mlp(params["critic"], last_obs, act)[:, 0]
 
