@@ -18,6 +18,8 @@
 #   accuracy solver_accuracy.py, JAX and Warp against JAX Newton 50/50 -> $OUT/solver_accuracy_gpu.json
 #   pd       pd_feasibility.py on both backends at 4 / 4               -> $OUT/pd_feasibility_gpu*.json
 #   sdo      profile_env.py's sdo_terms_b20480: the SDO reward's arithmetic alone  -> $OUT/profile_sdo_terms.jsonl
+#   profile  profile_ppo_parts.py: the parts of a PPO update beside the physics, Warp 4 / 4, 10 runs
+#                                                                       -> $OUT/profile_ppo_parts.jsonl
 #   test     python -m pytest -m gpu (the Warp env against JAX, a tiny PPO run and its resume)
 # benchmarks/merge_throughput.py then writes reports/bench/ppo_throughput.json from the bench files.
 set -uo pipefail
@@ -69,6 +71,8 @@ print('peer_sps', sps, why)" ;;
             step pd_warp 60 python3 benchmarks/pd_feasibility.py --dataset data/dataset.npz --envs 256 --steps 300 --backend warp --out "$OUT/pd_feasibility_gpu_warp.json" ;;
     sdo)    step sdo 60 python3 benchmarks/profile_env.py --dataset data/dataset.npz --only sdo_terms_b20480 \
                 --budget-s 120 --out "$OUT/profile_sdo_terms.jsonl" ;;
+    profile) step profile 120 python3 benchmarks/profile_ppo_parts.py --dataset data/dataset.npz --backend warp \
+                --n-runs 10 --budget-s $(( $(left) - 90 )) ${PARTS:+--only $PARTS} --out "$OUT/profile_ppo_parts.jsonl" ;;
     test)   step test 120 env JAX_PLATFORMS=cuda python3 -m pytest -m gpu tests/test_control_backend.py -x -q -p no:cacheprovider ;;
     *) echo "unknown step '$s'" ;;
   esac

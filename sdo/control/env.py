@@ -209,6 +209,9 @@ class ImitationEnv:
                  worlds: int | None = None, graph_mode: str | None = None):
         self.cfg = cfg
         self.backend = cfg.backend or "jax"
+        # the ``substeps`` physics steps of a control step: a lax.scan (one traced step: compiles fast on
+        # the CPU) unless this is set before the first trace (benchmarks/profile_ppo_parts.py measures both)
+        self.unroll_substeps = False
         self.layout = layout
         self.reset_margin = int(reset_margin)
         self.distance_weights = tuple(float(w) for w in distance_weights)
@@ -425,10 +428,14 @@ class ImitationEnv:
         a = jnp.clip(action, -1.0, 1.0)
         data = state.data.replace(ctrl=a.astype(state.data.ctrl.dtype))
 
-        def substep(d, _):
-            return mjx.step(self.model, d), None
+        if self.unroll_substeps:
+            for _ in range(cfg.substeps):
+                data = mjx.step(self.model, data)
+        else:
+            def substep(d, _):
+                return mjx.step(self.model, d), None
 
-        data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
+            data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
         data = self.refresh(data)
         info = state.info
         traj = info["traj"]
