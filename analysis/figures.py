@@ -17,6 +17,8 @@ import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from sdo.study import CONDITIONS, SWEPT, SWEPT_SYMBOLS
+
 __all__ = [
     "CONDITION_COLORS",
     "SWEEP_PARAMS",
@@ -32,8 +34,8 @@ __all__ = [
 CONDITION_COLORS = {"baseline": "#6b6b6b", "ungated": "#e08214", "sdo": "#2166ac"}
 ENERGY_COLORS = {"E_SDO": "#2166ac", "E_lat": "#1b9e77", "E_ref": "#d95f02"}
 ENERGY_LABELS = {"E_SDO": r"$E_{SDO}$ (joint)", "E_lat": r"$E_{lat}$", "E_ref": r"$E_{ref}$"}
-SWEEP_PARAMS = ("beta", "lambda_ref", "tau_energy", "tau_distance")
-PARAM_SYMBOLS = {"beta": "β", "lambda_ref": "λ", "tau_energy": "τE", "tau_distance": "τd"}
+SWEEP_PARAMS = SWEPT  # the swept SDO fields (sdo.study)
+PARAM_SYMBOLS = SWEPT_SYMBOLS
 
 
 def _new_figure(width: float, height: float, ncols: int = 1) -> tuple[Figure, list]:
@@ -233,7 +235,7 @@ def _band(ax, bands: dict[str, pd.DataFrame], *, sd: bool = True) -> None:
 
 # ------------------------------------------------------------------------------------------ Fig. 5
 def fig_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None = None, *,
-                   conditions: Sequence[str] = ("baseline", "ungated", "sdo")) -> Figure:
+                   conditions: Sequence[str] = CONDITIONS) -> Figure:
     """Fig. 5: the short diagnostic — (a) training return curves, (b) common-evaluator return bars."""
     _require(runs, ["condition", "eval_return"], "Fig. 5 (diagnostic runs)")
     fig, (ax_a, ax_b) = _new_figure(10.0, 4.2, ncols=2)

@@ -29,6 +29,7 @@ import pandas as pd
 from analysis import figures as F
 from analysis import tables as T
 from analysis.stats import compare_family
+from sdo.study import CONDITIONS
 
 __all__ = [
     "StudyTables",
@@ -482,7 +483,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
             dcurves = None if dcurves.empty else canonical_order(dcurves)
         if dcurves is None:
             missing.append("diagnostic stage: no training-return curves; Fig. 5(a) left empty")
-        for c in ("baseline", "ungated", "sdo"):
+        for c in CONDITIONS:
             if c not in set(diag_in["condition"]):
                 missing.append(f"diagnostic stage: no finished {c} run")
         artifacts.append(_figure_artifact(

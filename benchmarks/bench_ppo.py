@@ -70,13 +70,13 @@ def synthetic_reference(mj_model, T: int, site_names, rate_hz: float = 100.0):
 
 
 def synthetic_prior(ref, nq: int, nv: int):
-    from sdo.control.env import PriorArrays
+    from sdo.prior.types import Prior
 
     T = ref.qpos.shape[0]
     tq = np.concatenate([ref.qpos[1:], ref.qpos[-1:]])
     tv = np.concatenate([ref.qvel[1:], ref.qvel[-1:]])
     ph = np.arange(T) / 50.0
-    return PriorArrays(tq, tv, 0.5 + 0.5 * np.sin(ph), 0.3 + 0.3 * np.cos(ph), np.ones(T, bool),
+    return Prior(tq, tv, 0.5 + 0.5 * np.sin(ph), 0.3 + 0.3 * np.cos(ph), np.ones(T, bool),
                        np.full(nq, 0.2), np.full(nv, 1.0))
 
 

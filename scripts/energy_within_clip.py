@@ -64,7 +64,7 @@ def main(argv=None) -> pd.DataFrame:
     from analysis.tables import atomic_write_text
     from sdo.data.dataset import MotionDataset
     from sdo.prior.analysis import composite_error, spearman_table
-    from sdo.stages import prior_filename
+    from sdo.study import prior_filename
 
     run = _calibration_run(args.store, args.run)
     ccfg = json.loads((run / "config.json").read_text())

@@ -100,12 +100,14 @@ def main(argv=None) -> dict:
     import jax.numpy as jnp
 
     from analysis.stats import compare_family
-    from sdo.config import EnvConfig, EvalConfig
-    from sdo.control.env import ImitationEnv, PriorArrays
+    from sdo.config import EvalConfig
     from sdo.control.evaluate import evaluate
     from sdo.control.ppo import load_policy
     from sdo.data.dataset import DatasetError, MotionDataset
-    from sdo.prior.build import load_prior
+    from sdo.orchestrate.context import RunFailed
+    from sdo.orchestrate.spec import typed_run_config
+    from sdo.stages import build_control_env
+    from sdo.study import control_references
 
     if args.dataset is None:
         data_keys = {k for r in runs for k in r["cfg"]["inputs"].get("data", [])}
@@ -123,19 +125,16 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     for r in runs:
         c = r["cfg"]
-        env_cfg = EnvConfig(**c["config"]["env"])
-        role = "validation" if c["kind"] == "validation" else "formal"  # as sdo.stages does
-        refs = list(env_cfg.references or ds.roles.get(role, ()))
+        run_cfg = typed_run_config(c["kind"], c["config"])
+        refs = control_references(run_cfg.env.references, ds.roles, c["kind"])
         cal = args.store / c["inputs"]["calibration"][0] / "artifacts"
-        sdo_cfg = c["config"]["sdo"]
-        ekey = (env_cfg.model_dump_json(), tuple(refs), str(cal))
+        sdo_cfg = run_cfg.sdo
+        ekey = (run_cfg.env.model_dump_json(), tuple(refs), str(cal), (sdo_cfg.w_pos, sdo_cfg.w_vel, sdo_cfg.w_rot))
         if ekey not in envs:
-            priors = []
-            for name in refs:
-                pr = load_prior(cal / f"prior_{name}.npz", ds.layout)
-                priors.append(PriorArrays(pr.target_qpos, pr.target_qvel, pr.E_lat, pr.E_ref, pr.valid, pr.s_q, pr.s_qd))
-            envs[ekey] = ImitationEnv(env_cfg, ds.model_xml, ds.layout, [ds.trajectories[n] for n in refs], priors,
-                                      distance_weights=(sdo_cfg["w_pos"], sdo_cfg["w_vel"], sdo_cfg["w_rot"]))
+            try:
+                envs[ekey] = build_control_env(ds, run_cfg, c["kind"], cal)[0]
+            except RunFailed as e:
+                _fail(f"run {r['key']}: {e}")
         env = envs[ekey]
         try:
             actor, stats, settings = load_policy(r["policy"].read_bytes(), str(r["policy"]))
@@ -155,7 +154,7 @@ def main(argv=None) -> dict:
                    stored_eval_episode_length=r["results"].get("eval_episode_length"),
                    stored_device=r["results"].get("device"))
         if args.check:
-            ev_c = evaluate(actor, stats, env, seed=int(c["seed"]), eval_cfg=EvalConfig(**c["config"]["eval"]), **kw)
+            ev_c = evaluate(actor, stats, env, seed=int(c["seed"]), eval_cfg=run_cfg.eval, **kw)
             row.update(check_eval_return=ev_c["eval_return"], check_eval_episode_length=ev_c["eval_episode_length"])
         rows.append(row)
         print(json.dumps({k: row[k] for k in ("condition", "seed", "eval_return", "eval_episode_length",

@@ -23,6 +23,7 @@ import numpy as np
 
 from sdo.orchestrate.context import Interrupted, RunContext, RunFailed
 from sdo.orchestrate.registry import register_stage
+from sdo.study import ROLES, control_references, control_role, prior_filename, resolve_sdo
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -134,10 +135,6 @@ def load_bundle(ctx: RunContext):
 
 
 # -------------------------------------------------------------------------------------- calibration
-def control_references(ds, stage_role: str) -> list[str]:
-    return list(ds.roles.get(stage_role, ()))
-
-
 @register_stage("calibration")
 def run_calibration(ctx: RunContext) -> dict:
     """Sec. 3.6 calibration, the trajectory-bound priors (Alg. 1), prior sanity, the forecast baselines
@@ -213,7 +210,7 @@ def run_calibration(ctx: RunContext) -> dict:
     ctx.progress(4, 5)
     c = bundle.cfg
     rows = []
-    for role in ("pretrain", "calibration", "validation", "formal"):
+    for role in ROLES:
         trajs = ds.role(role)
         rows.append({"role": role, "clips": " ".join(t.name for t in trajs),
                      "windows": int(sum(window_counts([t for t in trajs], c.n_hist, c.n_fut)))})
@@ -246,62 +243,69 @@ def _pretrain_split(ctx: RunContext) -> dict:
     return {}
 
 
-def prior_filename(name: str) -> str:
-    return "prior_" + name.replace("/", "__") + ".npz"
-
-
 # ------------------------------------------------------------------------------------------ control
-SWEPT = ("beta", "lambda_ref", "tau_energy", "tau_distance")
 _ENVS: dict[tuple, Any] = {}
 
 
-def _prior_arrays(ctx: RunContext, ds, name: str):
-    from sdo.control.env import PriorArrays
+def build_control_env(ds, cfg, kind: str, calibration: Path, *, worlds: int | None = None):
+    """The imitation env of a control run of ``kind`` and the reference names it tracks.
+
+    ``ds`` is the run's ``MotionDataset``, ``cfg`` its control config (``env``, ``sdo``; a
+    ``ControlRunConfig`` or a stage model), ``calibration`` the calibration run's artifacts folder
+    (its ``prior_*.npz`` files, ``sdo.study.prior_filename``). The stages and
+    ``scripts/reevaluate.py`` build their envs here. Raises ``RunFailed`` naming what is missing."""
+    from sdo.control.env import ImitationEnv
+    from sdo.prior.artifacts import ArtifactError
     from sdo.prior.build import load_prior
 
-    pr = load_prior(_artifact(ctx.inputs["calibration"], prior_filename(name)), ds.layout)
-    return PriorArrays(pr.target_qpos, pr.target_qvel, pr.E_lat, pr.E_ref, pr.valid, pr.s_q, pr.s_qd)
+    refs = control_references(cfg.env.references, ds.roles, kind)
+    if not refs:
+        raise RunFailed(f"no reference trajectories: env.references is empty and the dataset role "
+                        f"{control_role(kind)!r} is empty")
+    unknown = [r for r in refs if r not in ds.trajectories]
+    if unknown:
+        raise RunFailed(f"env.references: {unknown} not in the dataset")
+    priors = []
+    for r in refs:
+        path = Path(calibration) / prior_filename(r)
+        if not path.is_file():
+            raise RunFailed(f"upstream artifact missing: {path}")
+        try:
+            priors.append(load_prior(path, ds.layout))
+        except ArtifactError as e:
+            raise RunFailed(str(e)) from None
+    env = ImitationEnv(cfg.env, ds.model_xml, ds.layout, [ds.trajectories[r] for r in refs], priors,
+                       distance_weights=(cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot), worlds=worlds)
+    return env, refs
 
 
-def control_env(ctx: RunContext, role: str, group_size: int = 1):
+def control_env(ctx: RunContext, group_size: int = 1):
     """The imitation env (and its PPO trainer) for a control run; cached so that runs and stages
     that share references and settings share one compiled program. ``group_size`` runs are stepped
     at once (the Warp backend sizes its contact buffers for all their envs)."""
-    from sdo.control.env import ImitationEnv
     from sdo.control.ppo import make_train
 
     ds = load_dataset(ctx)
     cfg = ctx.cfg
-    refs = list(cfg.env.references or ds.roles.get(role, ()))
-    if not refs:
-        raise RunFailed(f"no reference trajectories: env.references is empty and the dataset role {role!r} is empty")
-    unknown = [r for r in refs if r not in ds.trajectories]
-    if unknown:
-        raise RunFailed(f"env.references: {unknown} not in the dataset")
+    refs = control_references(cfg.env.references, ds.roles, ctx.kind)
     cal = _artifact(ctx.inputs["calibration"], "calibration.npz")
     worlds = max(group_size * cfg.ppo.num_envs, cfg.eval.num_envs) if cfg.env.backend == "warp" else None
     key = (ds.sha256(), tuple(refs), cfg.env.model_dump_json(), cfg.ppo.model_dump_json(), str(cal.resolve()),
            (cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot), worlds)
     if key not in _ENVS:
-        priors = [_prior_arrays(ctx, ds, r) for r in refs]
-        env = ImitationEnv(cfg.env, ds.model_xml, ds.layout, [ds.trajectories[r] for r in refs], priors,
-                           distance_weights=(cfg.sdo.w_pos, cfg.sdo.w_vel, cfg.sdo.w_rot), worlds=worlds)
+        env, refs = build_control_env(ds, cfg, ctx.kind, cal.parent, worlds=worlds)
         _ENVS.clear()  # one env at a time per process keeps memory flat
         _ENVS[key] = (env, make_train(cfg.ppo, env), refs)
     return _ENVS[key]
 
 
 def sdo_params_for(ctx: RunContext):
-    """Eq. 20's parameters of a run: the stage's (locked) SDO values, the swept cell, the condition."""
+    """Eq. 20's parameters of a run: the stage's (locked) SDO values, the swept cell, the condition
+    (``sdo.study.resolve_sdo``, the rule the plan resolved the run's config with; it is idempotent)."""
+    from sdo.config import SDOConfig
     from sdo.control.env import SDOParams
 
-    vals = ctx.cfg.sdo.model_dump()
-    vals.update({k: float(v) for k, v in (ctx.params or {}).items() if k in SWEPT})
-    if ctx.condition == "baseline":
-        vals["beta"] = 0.0  # Eq. 6 with r_SDO = 0: the baseline's reward exactly
-    vals["ungated"] = ctx.condition == "ungated" or bool(vals.get("ungated", False))
-    from sdo.config import SDOConfig
-
+    vals = resolve_sdo(ctx.cfg.sdo.model_dump(), ctx.condition, cell=ctx.params)
     return SDOParams.from_config(SDOConfig(**vals)), vals
 
 
@@ -312,7 +316,7 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
 
 
-def _control_group(ctxs: list[RunContext], role: str) -> list:
+def _control_group(ctxs: list[RunContext]) -> list:
     """Train the runs of one group as one vmapped PPO program, then evaluate each (Sec. 4.4)."""
     # A group resumes together from one common checkpoint step, so that the vmapped program (and its
     # numbers) is the same as in an uninterrupted run. A kill while the group's checkpoints were being
@@ -335,7 +339,7 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         out: dict[int, Any] = {}
         for s in sorted(set(steps)):
             idx = [i for i, x in enumerate(steps) if x == s]
-            for i, r in zip(idx, _control_group([ctxs[i] for i in idx], role)):
+            for i, r in zip(idx, _control_group([ctxs[i] for i in idx])):
                 out[i] = r
         return [out[i] for i in range(len(ctxs))]
 
@@ -355,7 +359,7 @@ def _control_group(ctxs: list[RunContext], role: str) -> list:
         for f in ("ppo", "env", "eval"):
             if getattr(c.cfg, f) != getattr(c0.cfg, f):
                 raise RunFailed(f"runs grouped into one task differ in {f!r} settings")
-    env, trainer, refs = control_env(c0, role, len(ctxs))
+    env, trainer, refs = control_env(c0, len(ctxs))
     ppo = c0.cfg.ppo
     sdo_list, sdo_vals = zip(*[sdo_params_for(c) for c in ctxs])
     sdo = SDOParams.stack(list(sdo_list))
@@ -456,16 +460,16 @@ def _rollout_pictures(ctxs, res, env, ppo, results) -> None:
 @register_stage("validation", grouped=True)
 def run_validation(ctxs: list[RunContext]) -> list:
     """Sec. 4.3's sweep cells on the validation subset (the engine selects and locks)."""
-    return _control_group(ctxs, "validation")
+    return _control_group(ctxs)
 
 
 @register_stage("diagnostic", grouped=True)
 def run_diagnostic(ctxs: list[RunContext]) -> list:
     """Sec. 4.6: baseline / ungated (Eq. 22) / sdo (Eq. 20) on the formal reference."""
-    return _control_group(ctxs, "formal")
+    return _control_group(ctxs)
 
 
 @register_stage("formal", grouped=True)
 def run_formal(ctxs: list[RunContext]) -> list:
     """Sec. 4.4 / 5.3: paired seeds, baseline vs sdo on the formal reference."""
-    return _control_group(ctxs, "formal")
+    return _control_group(ctxs)

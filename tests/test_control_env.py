@@ -11,7 +11,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from control_fixtures import SITES, TINY_XML, tiny_layout, tiny_model, tiny_qpos, tiny_xml  # noqa: E402
 
 from sdo.config import EnvConfig, MimicConfig  # noqa: E402
-from sdo.control.env import ImitationEnv, PriorArrays, SDOParams, kinematic_reference  # noqa: E402
+from sdo.control.env import ImitationEnv, SDOParams, kinematic_reference  # noqa: E402
+from sdo.prior.types import Prior  # noqa: E402
 from sdo.control.mimic import max_mimic_reward, mimic_reward  # noqa: E402
 
 N_ENVS = 6
@@ -126,7 +127,7 @@ def test_sdo_bonus_in_step_and_beta_zero(env, fns):
         rv = np.asarray(p0.ref_qvel[r, :L])
         valid = np.ones(L, bool)
         valid[:3] = False
-        priors.append(PriorArrays(rq, rv, np.full(L, 0.3), np.full(L, 0.1), valid, np.full(11, 0.2), np.full(10, 1.0)))
+        priors.append(Prior(rq, rv, np.full(L, 0.3), np.full(L, 0.1), valid, np.full(11, 0.2), np.full(10, 1.0)))
     m = tiny_model()
     refs = [kinematic_reference(m, tiny_qpos(120), 0.01, SITES),
             kinematic_reference(m, tiny_qpos(90, phase=1.0, yaw_rate=-0.2), 0.01, SITES)]
@@ -162,7 +163,7 @@ def test_bad_inputs_raise(env):
     with pytest.raises(ValueError, match="site 'nope'"):
         ImitationEnv(EnvConfig(mimic=MimicConfig(sites=["upper_body", "nope"])), TINY_XML, tiny_layout(), [ref])
     with pytest.raises(ValueError, match=r"priors\[0\]\.E_lat"):
-        env.make_params([ref], PriorArrays(ref.qpos, ref.qvel, np.zeros(3), np.zeros(50), np.ones(50, bool),
+        env.make_params([ref], Prior(ref.qpos, ref.qvel, np.zeros(3), np.zeros(50), np.ones(50, bool),
                                            np.ones(11), np.ones(10)))
     with pytest.raises(ValueError, match=r"references\[0\]\.qvel"):
         env.make_params([ref._replace(qvel=ref.qvel[:, :5])])

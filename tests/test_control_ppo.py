@@ -15,7 +15,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from control_fixtures import SITES, ramp_qpos, tiny_layout, tiny_model, tiny_xml  # noqa: E402
 
 from sdo.config import EnvConfig, MimicConfig, PPOConfig, SDOConfig  # noqa: E402
-from sdo.control.env import ImitationEnv, PriorArrays, SDOParams, kinematic_reference  # noqa: E402
+from sdo.control.env import ImitationEnv, SDOParams, kinematic_reference  # noqa: E402
+from sdo.prior.types import Prior  # noqa: E402
 from sdo.control.evaluate import evaluate  # noqa: E402
 from sdo.control.ppo import (_derived, load_policy, make_train, policy_from_runner, restore_runner,  # noqa: E402
                              serialize_policy, serialize_runner, train_many)
@@ -51,7 +52,7 @@ def setup():
     tv = np.concatenate([ref.qvel[2:], ref.qvel[-1:].repeat(2, 0)])
     valid = np.ones(L, bool)
     valid[:3] = False
-    prior = PriorArrays(tq, tv, np.linspace(0.0, 1.5, L), np.linspace(0.5, 0.0, L), valid, np.full(11, 0.2), np.ones(10))
+    prior = Prior(tq, tv, np.linspace(0.0, 1.5, L), np.linspace(0.5, 0.0, L), valid, np.full(11, 0.2), np.ones(10))
     prior0 = prior._replace(E_lat=np.zeros(L), E_ref=np.zeros(L))
     nan_ref = ref._replace(qvel=ref.qvel + 1e30)
     params = dict(base=env.make_params([ref]), prior=env.make_params([ref], prior),

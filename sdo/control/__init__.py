@@ -1,6 +1,6 @@
 """Control layer: MJX imitation env, LocoMuJoCo MimicReward, vmapped PPO, the Sec. 4.4 evaluator.
 
-- ``sdo.control.env``:  ``ImitationEnv``, ``SDOParams``, ``PriorArrays``, ``ReferenceArrays``, ``EnvParams``,
+- ``sdo.control.env``:  ``ImitationEnv``, ``SDOParams``, ``ReferenceArrays``, ``EnvParams``,
   ``kinematic_reference``
 - ``sdo.control.mimic``: ``mimic_reward``, ``max_mimic_reward``
 - ``sdo.control.ppo``:  ``make_train``, ``train_many``, ``serialize_runner``, ``restore_runner``,

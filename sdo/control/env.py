@@ -51,7 +51,6 @@ from sdo.control.mimic import MimicState, mimic_reward, site_velocity
 
 __all__ = [
     "SDOParams",
-    "PriorArrays",
     "ReferenceArrays",
     "EnvParams",
     "State",
@@ -83,18 +82,6 @@ class SDOParams(NamedTuple):
     @staticmethod
     def stack(items: Sequence["SDOParams"]) -> "SDOParams":
         return SDOParams(*[np.asarray([getattr(p, f) for p in items], np.float32) for f in SDOParams._fields])
-
-
-class PriorArrays(NamedTuple):
-    """One reference's trajectory-bound prior (docs/CONTRACTS.md, sdo.prior)."""
-
-    target_qpos: np.ndarray  # (T, nq)
-    target_qvel: np.ndarray  # (T, nv)
-    E_lat: np.ndarray  # (T,)
-    E_ref: np.ndarray  # (T,)
-    valid: np.ndarray  # (T,) bool
-    s_q: np.ndarray  # (nq,)
-    s_qd: np.ndarray  # (nv,)
 
 
 class ReferenceArrays(NamedTuple):
@@ -204,7 +191,7 @@ class ImitationEnv:
 
     def __init__(self, cfg: EnvConfig, model_xml: str, layout: Any,
                  references: Sequence[ReferenceArrays | Any],
-                 priors: Sequence[PriorArrays] | PriorArrays | None = None, *,
+                 priors: Sequence[Any] | Any | None = None, *,
                  reset_margin: int = 50, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
                  worlds: int | None = None, graph_mode: str | None = None):
         self.cfg = cfg
@@ -274,14 +261,15 @@ class ImitationEnv:
         self.observation_size = int(2 * (mj.nq - 2) + 2 * mj.nv + 2)
 
     # ------------------------------------------------------------------------------------ params
-    def make_params(self, references: Sequence[Any], priors: Sequence[PriorArrays] | PriorArrays | None = None) -> EnvParams:
-        """Pad references (and their priors, aligned by index) to one length; validate shapes."""
+    def make_params(self, references: Sequence[Any], priors: Sequence[Any] | Any | None = None) -> EnvParams:
+        """Pad references (and their priors, aligned by index) to one length; validate shapes. A prior is an
+        ``sdo.prior.Prior`` or any object with its array fields (``sdo.prior.types.PRIOR_ARRAYS``)."""
         refs = [r if isinstance(r, ReferenceArrays) else reference_from_trajectory(r) for r in references]
         if not refs:
             raise _err("references: need at least one reference trajectory")
         nq, nv = self.layout.nq, self.layout.nv
         nsite = len(self.layout.site_names)
-        if isinstance(priors, PriorArrays):
+        if priors is not None and hasattr(priors, "target_qpos"):  # one prior
             priors = [priors]
         if priors is not None and len(priors) != len(refs):
             raise _err(f"priors: {len(priors)} priors for {len(refs)} references")

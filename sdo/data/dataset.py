@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sdo.study import ROLES
+
 FORMAT = "sdo-motion-dataset/1"
 TRAJ_ARRAYS = ("qpos", "qvel", "xpos", "xquat", "site_xpos", "site_xmat", "site_cvel")
-ROLES = ("pretrain", "calibration", "validation", "formal")
 
 
 class DatasetError(ValueError):

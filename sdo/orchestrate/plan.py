@@ -45,7 +45,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from .spec import SWEPT, StageSpec, Study, ValidationStage, canonical_json, display_path, sha256_json
+from sdo.study import ROLES, SWEPT, resolve_sdo
+
+from .spec import StageSpec, Study, ValidationStage, canonical_json, display_path, sha256_json
 from .store import RunStore, StoreError, read_json, read_json_checked, sha256_file
 
 SDO_ROOT = Path(__file__).resolve().parents[1]
@@ -366,7 +368,7 @@ def check_names(study: Study, names: list[str]) -> None:
                                             f"{', '.join(m.data.collections)}; `sdo-data list` shows them)")
             if cat is None:
                 continue
-            for role in ("pretrain", "calibration", "validation", "formal"):
+            for role in ROLES:
                 for j, pat in enumerate(getattr(m.data.roles, role)):
                     if "/" in pat:
                         col, pn = pat.split("/", 1)
@@ -460,7 +462,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
             for combo in itertools.product(*(axes[k] for k in SWEPT)):
                 cell = dict(zip(SWEPT, combo))
                 cfg = json.loads(json.dumps(base_cfg))
-                cfg["sdo"].update(cell)
+                cfg["sdo"] = resolve_sdo(cfg["sdo"], "sdo", cell=cell)
                 runs += [mk("sdo", cell, seed, cfg, 0) for seed in m.seeds]
             return runs
 
@@ -495,7 +497,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
                 round_runs = []
                 for cell in cells:
                     cfg = json.loads(json.dumps(base_cfg))
-                    cfg["sdo"].update(cell)
+                    cfg["sdo"] = resolve_sdo(cfg["sdo"], "sdo", cell=cell)
                     for seed in m.seeds:
                         r = mk("sdo", cell, seed, cfg, rnd)
                         if r.key is not None and r.key in seen:
@@ -527,11 +529,7 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
             for cond in m.conditions:
                 for seed in m.seeds:
                     cfg = json.loads(json.dumps(base_cfg))
-                    if lock is not None:
-                        cfg["sdo"].update({k: lock["locked"][k] for k in SWEPT})
-                    cfg["sdo"]["ungated"] = cond == "ungated"
-                    if cond == "baseline":  # the config says what ran: no SDO term (Eq. 6 with beta = 0)
-                        cfg["sdo"]["beta"] = 0.0
+                    cfg["sdo"] = resolve_sdo(cfg["sdo"], cond, lock=lock["locked"] if lock is not None else {})
                     sp.runs.append(mk(cond, {}, seed, cfg))
         else:
             sp.runs.append(mk("", {}, m.seed, base_cfg))

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from .spec import KINDS
+from sdo.study import KINDS
 
 ENV_VAR = "SDO_STAGE_MODULES"
 DEFAULT_MODULES = ("sdo.stages",)

@@ -15,12 +15,13 @@ from typing import Any
 
 import pandas as pd
 
+from sdo.study import CONTROL_KINDS, SWEPT, resolve_sdo
+
 from .plan import code_version as _code_version
 from .plan import git_sha, make_plan
 from .spec import SpecError, load_study
 from .store import RunStore
 
-SWEPT = ("beta", "lambda_ref", "tau_energy", "tau_distance")
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "numpy", "scipy", "pandas",
             "matplotlib", "mlflow", "ray", "pydantic")
 
@@ -41,16 +42,13 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
         for r in sp.runs:
             if sp.kind == "calibration" and r.key and store.run(r.key).state() == "done":
                 extra["calibration"] = store.run(r.key)
-            if sp.kind not in ("validation", "diagnostic", "formal"):
+            if sp.kind not in CONTROL_KINDS:
                 continue
             row: dict[str, Any] = {"stage": r.stage, "kind": r.kind, "condition": r.condition, "seed": r.seed,
                                    "run_key": r.key, "status": r.status, "round": r.round}
-            sdo = (r.config or {}).get("sdo", {})
-            for k in SWEPT:
-                row[k] = r.params.get(k, sdo.get(k))
-            row["ungated"] = bool(sdo.get("ungated", False)) or r.condition == "ungated"
-            if r.condition == "baseline":
-                row["beta"] = 0.0
+            sdo = resolve_sdo((r.config or {}).get("sdo", {}), r.condition, cell=r.params)
+            row.update({k: sdo.get(k) for k in SWEPT})
+            row["ungated"] = bool(sdo.get("ungated", False))
             res = store.run(r.key).results() if r.key else None
             if res:
                 for k in ("total_timesteps", "eval_return", "eval_episode_length", "eval_episodes",
@@ -210,7 +208,7 @@ def _collect_experiment(experiment: str, rs: RunStore):
     rows, curves = [], []
     for run in runs:
         t = run.data.tags
-        if t.get("sdo.kind") not in ("validation", "diagnostic", "formal"):
+        if t.get("sdo.kind") not in CONTROL_KINDS:
             continue
         key = t.get("sdo.run_key")
         res = rs.run(key).results() or {}

@@ -42,9 +42,8 @@ from sdo.config import (
     PredictorTrainConfig,
     SDOConfig,
 )
+from sdo.study import CONDITIONS, FORMAL_CONDITIONS, KINDS
 
-KINDS = ("dataset", "pretrain", "calibration", "validation", "diagnostic", "formal")
-SWEPT = ("beta", "lambda_ref", "tau_energy", "tau_distance")
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"  # study and stage names: never a path, <= 64 chars
 MAX_NODES = 100_000  # YAML nodes of a spec, aliases expanded (the largest shipped spec has < 1,000)
 Seed = Annotated[int, Field(ge=0, lt=2**31)]
@@ -204,9 +203,7 @@ class ValidationStage(_ControlStage):
 
 class DiagnosticStage(_ControlStage):
     kind: Literal["diagnostic"]
-    conditions: list[Literal["baseline", "ungated", "sdo"]] = Field(
-        default_factory=lambda: ["baseline", "ungated", "sdo"], min_length=1
-    )
+    conditions: list[Literal[CONDITIONS]] = Field(default_factory=lambda: list(CONDITIONS), min_length=1)
     seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
 
     _seeds = field_validator("seeds")(lambda v: _unique(v, "seed"))
@@ -219,7 +216,7 @@ class DiagnosticStage(_ControlStage):
 
 class FormalStage(_ControlStage):
     kind: Literal["formal"]
-    conditions: list[Literal["baseline", "sdo"]] = Field(default_factory=lambda: ["baseline", "sdo"], min_length=1)
+    conditions: list[Literal[FORMAL_CONDITIONS]] = Field(default_factory=lambda: list(FORMAL_CONDITIONS), min_length=1)
     seeds: list[Seed] = Field(default_factory=lambda: [0, 1, 2, 3, 4], min_length=1)
 
     _seeds = field_validator("seeds")(lambda v: _unique(v, "seed"))

@@ -32,6 +32,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+from sdo.study import CONTROL_KINDS
+
 from .plan import Plan, PlannedRun, StagePlan, git_sha
 from .store import RunStore, StoreError, atomic_write_json, read_json_checked
 
@@ -96,8 +98,6 @@ def run_name(r: PlannedRun) -> str:
     rnd = f"r{r.round}" if r.round else ""
     return "/".join(x for x in (r.stage, r.condition, f"s{r.seed}", rnd, cell, r.key) if x)
 
-
-CONTROL_KINDS = ("validation", "diagnostic", "formal")
 
 
 def stage_summary(sp: StagePlan, store: RunStore) -> dict[str, float]:

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -32,9 +31,10 @@ from sdo.model.train import PredictorBundle
 from sdo.model.windows import clip_states
 from sdo.prior.artifacts import ArtifactError, read_npz, write_npz
 from sdo.prior.calibrate import Calibration
+from sdo.prior.types import PRIOR_ARRAYS, Prior
 
 KIND, FORMAT = "prior", "sdo.prior/1"
-_ARRAYS = ("target_qpos", "target_qvel", "E_lat", "E_ref", "valid", "s_q", "s_qd")
+_ARRAYS = PRIOR_ARRAYS
 
 
 def layout_fingerprint(layout: Any) -> str:
@@ -48,22 +48,6 @@ def layout_fingerprint(layout: Any) -> str:
 def _describe(layout: Any) -> str:
     return (f"nq={layout.nq}, nv={layout.nv}, quat_blocks={np.asarray(layout.quat_blocks).reshape(-1, 4).tolist()}, "
             f"{len(layout.joint_names)} joints")
-
-
-@dataclass(frozen=True, eq=False)
-class Prior:
-    target_qpos: np.ndarray  # (T, nq)
-    target_qvel: np.ndarray  # (T, nv)
-    E_lat: np.ndarray  # (T,)
-    E_ref: np.ndarray  # (T,)
-    valid: np.ndarray  # (T,) bool
-    s_q: np.ndarray  # (nq,)
-    s_qd: np.ndarray  # (nv,)
-    meta: dict = field(default_factory=dict, compare=False)
-
-    @property
-    def T(self) -> int:
-        return len(self.valid)
 
 
 def build_prior(reference: Any, layout: Any, bundle: PredictorBundle, calib: Calibration, name: str = "") -> Prior:

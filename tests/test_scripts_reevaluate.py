@@ -1,0 +1,101 @@
+"""scripts/reevaluate.py on a tiny hand-made run store: a validation stage's policy re-evaluated.
+
+The store holds what the stages write (a dataset file, the calibration run's ``prior_<ref>.npz`` named
+by ``sdo.study.prior_filename``, a finished validation run with its config and policy); the reference
+name has a collection prefix (``deepmimic/ramp``), so the prior file is ``prior_deepmimic__ramp.npz``.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "scripts"))
+from control_fixtures import SITES, ramp_qpos, tiny_layout, tiny_xml  # noqa: E402
+
+import reevaluate  # noqa: E402
+from sdo.config import EnvConfig, EvalConfig, MimicConfig, PPOConfig, SDOConfig  # noqa: E402
+from sdo.control.env import ImitationEnv, kinematic_reference  # noqa: E402
+from sdo.control.ppo import make_train, serialize_policy  # noqa: E402
+from sdo.data.dataset import Layout, MotionDataset, Trajectory  # noqa: E402
+from sdo.prior.build import layout_fingerprint, save_prior  # noqa: E402
+from sdo.prior.types import Prior  # noqa: E402
+from sdo.study import prior_filename  # noqa: E402
+
+REF = "deepmimic/ramp"
+CV = "test-code-version"
+
+
+def _store(tmp_path: Path) -> tuple[Path, Path]:
+    import mujoco
+
+    xml = tiny_xml(gravity=False, damping=20.0)
+    m = mujoco.MjModel.from_xml_string(xml)
+    lay0 = tiny_layout()
+    layout = Layout(nq=11, nv=10, joint_names=lay0.joint_names, quat_blocks=lay0.quat_blocks, pos_idx=lay0.pos_idx,
+                    body_names=tuple(m.body(i).name for i in range(m.nbody)), site_names=SITES)
+    ref = kinematic_reference(m, ramp_qpos(120), 0.01, SITES)
+    T = ref.qpos.shape[0]
+    traj = Trajectory(REF, "deepmimic", ref.qpos, ref.qvel, np.zeros((T, m.nbody, 3)), np.tile([1.0, 0, 0, 0], (T, m.nbody, 1)),
+                      ref.site_xpos, ref.site_xmat.reshape(T, len(SITES), 9), ref.site_cvel, loop=False, source_fps=100.0)
+    ds = MotionDataset(xml, layout, {REF: traj}, roles={"validation": (REF,), "formal": (REF,)})
+    store = tmp_path / "runs"
+    dataset = tmp_path / "dataset.npz"
+    ds.save(dataset)
+    # the calibration run: the reference's prior (the reference itself as the target, all valid)
+    cal = store / "cal0" / "artifacts"
+    cal.mkdir(parents=True)
+    save_prior(Prior(ref.qpos, ref.qvel, np.full(T, 0.3), np.full(T, 0.1), np.ones(T, bool), np.full(11, 0.2),
+                     np.ones(10), meta={"layout_fingerprint": layout_fingerprint(layout), "layout": "tiny"}),
+               cal / prior_filename(REF))
+    # a finished validation run: its resolved config and an untrained policy
+    env_cfg = EnvConfig(episode_steps=30, mimic=MimicConfig(sites=["upper_body", "right_foot", "left_foot", "head"]))
+    ppo = PPOConfig(num_envs=4, num_steps=4, num_minibatches=1, hidden=[8], total_timesteps=16)
+    ev = EvalConfig(num_envs=3, steps=40)
+    env = ImitationEnv(env_cfg, xml, layout, [traj])
+    runner = make_train(ppo, env).init(jax.random.PRNGKey(0), with_env=False)
+    run = store / "val0"
+    (run / "artifacts").mkdir(parents=True)
+    (run / "artifacts" / "policy.msgpack").write_bytes(serialize_policy(runner.params["actor"], runner.obs_stats, ppo))
+    config = {"ppo": ppo.model_dump(mode="json"), "env": env_cfg.model_dump(mode="json"),
+              "eval": ev.model_dump(mode="json"), "sdo": SDOConfig(beta=0.05).model_dump(mode="json")}
+    (run / "config.json").write_text(json.dumps({"stage": "validation", "kind": "validation", "condition": "sdo",
+                                                 "seed": 0, "code_version": CV, "config": config,
+                                                 "inputs": {"data": ["data0"], "calibration": ["cal0"]}}))
+    (run / "status.json").write_text(json.dumps({"status": "done"}))
+    (run / "results.json").write_text(json.dumps({"eval_return": 1.0, "eval_episode_length": 30.0}))
+    return store, dataset
+
+
+def test_reevaluates_a_validation_stage(tmp_path, monkeypatch):
+    monkeypatch.setenv("SDO_CODE_VERSION", CV)
+    store, dataset = _store(tmp_path)
+    out = tmp_path / "out" / "reeval.json"
+    res = reevaluate.main(["--store", str(store), "--dataset", str(dataset), "--stage", "validation",
+                           "--envs", "3", "--steps", "40", "--check", "--out", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(res))
+    (row,) = res["runs"]
+    assert row["condition"] == "sdo" and row["key"] == "val0" and row["stored_eval_return"] == 1.0
+    assert np.isfinite(row["eval_return"]) and row["eval_episodes"] > 0
+    # with the stage's own evaluator settings (here the same envs and steps) the numbers are the same
+    assert row["check_eval_return"] == row["eval_return"]
+    assert res["paired"] is None  # one condition: nothing to pair
+
+
+def test_missing_prior_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("SDO_CODE_VERSION", CV)
+    store, dataset = _store(tmp_path)
+    (store / "cal0" / "artifacts" / prior_filename(REF)).unlink()
+    with pytest.raises(SystemExit) as e:
+        reevaluate.main(["--store", str(store), "--dataset", str(dataset), "--stage", "validation",
+                         "--out", str(tmp_path / "o.json")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "prior_deepmimic__ramp.npz" in err, err
+    assert not (tmp_path / "o.json").exists()
