@@ -16,10 +16,13 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
+
+from analysis.report import NothingToReport, StudyTables, build_report
+from analysis.stats import paired_compare
 
 
 class InputError(Exception):
@@ -153,7 +156,6 @@ def paired_main(argv: Sequence[str]) -> int:
     except InputError as e:
         print(str(e), file=sys.stderr)
         return 2
-    from analysis.stats import paired_compare
 
     res = paired_compare(b, t, alpha=a.alpha, seed=a.seed, n_boot=a.n_boot, labels=(a.baseline, a.treatment))
     if a.json:
@@ -167,7 +169,10 @@ def paired_main(argv: Sequence[str]) -> int:
 
 
 # -------------------------------------------------------------------------------------------- report
-def report_main(argv: Sequence[str]) -> int:
+def report_main(argv: Sequence[str], from_spec: Callable[..., Any] | None = None) -> int:
+    """``sdo-report SPEC | --experiment NAME | --tables DIR``. ``from_spec`` builds the report of a spec or
+    an experiment from the run store (``sdo.orchestrate.report_source.build_report_from_spec``: the
+    ``sdo-report`` command passes it; this package never imports the engine)."""
     ap = _Parser(prog="sdo-report", description="Build a study report (headline, figures, tables, paired stats, "
                  "index.html). Also: `sdo-report paired FILE.csv` (paired statistics of a per-seed CSV; see "
                  "`sdo-report paired --help`).",
@@ -195,9 +200,9 @@ def report_main(argv: Sequence[str]) -> int:
         ap.error("--set needs SPEC (it overrides fields of the spec)")
     if a.store and a.tables:
         ap.error("--store does not apply to --tables (the tables are the input)")
-    from analysis.report import (NothingToReport, ReportSourceUnavailable, StudyTables, build_report,
-                                 build_report_from_spec)
-
+    if from_spec is None and not a.tables:
+        ap.error("a study report from a spec or an experiment reads the run store: run `sdo-report` "
+                 "(python -m sdo.orchestrate.report_cli), or give --tables DIR")
     kw = dict(seed=a.seed, n_boot=a.n_boot, force=a.force)
     where = a.tables or a.spec or a.experiment
     try:
@@ -209,14 +214,10 @@ def report_main(argv: Sequence[str]) -> int:
         else:
             if a.spec and not Path(a.spec).exists():
                 raise FileNotFoundError(f"{a.spec}: no such file")
-            res = build_report_from_spec(a.spec, a.out, a.store, experiment=a.experiment,
-                                         overrides=a.overrides, **kw)
+            res = from_spec(a.spec, a.out, a.store, experiment=a.experiment, overrides=a.overrides, **kw)
     except NothingToReport as e:
         print(str(e), file=sys.stderr)
         return 1
-    except ReportSourceUnavailable as e:
-        print(f"{where}: {e}", file=sys.stderr)
-        return 2
     except (FileNotFoundError, ValueError) as e:
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
         print(msg if msg.startswith(str(where)) else f"{where}: {msg}", file=sys.stderr)
@@ -235,12 +236,12 @@ def report_main(argv: Sequence[str]) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, from_spec: Callable[..., Any] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         if argv and argv[0] == "paired":
             return paired_main(argv[1:])
-        return report_main(argv)
+        return report_main(argv, from_spec)
     except BrokenPipeError:  # e.g. `sdo-report paired f.csv --json | head`
         sys.stderr.close()
         return 0

@@ -1,8 +1,9 @@
 """Study report: results tables in, ``reports/<study>/`` out (figures, tables, paired stats, index.html).
 
-The integrator fills :class:`StudyTables` from the run store / MLflow (see
-:func:`build_report_from_spec`); :func:`build_report` needs nothing but pandas DataFrames, so it also runs
-on CSV files (:meth:`StudyTables.from_dir`).  Anything missing — no runs, half-finished runs, a stage not
+The engine fills :class:`StudyTables` from the run store / MLflow
+(``sdo.orchestrate.report_source.build_report_from_spec``); :func:`build_report` needs nothing but pandas
+DataFrames, so it also runs on CSV files (:meth:`StudyTables.from_dir`). This package never imports the
+engine or JAX.  Anything missing — no runs, half-finished runs, a stage not
 run yet, no Spearman table — is listed in ``ReportResult.missing`` and on the index page, and the rest is
 built.
 
@@ -34,10 +35,8 @@ from sdo.study import CONDITIONS
 __all__ = [
     "StudyTables",
     "ReportResult",
-    "ReportSourceUnavailable",
     "NothingToReport",
     "build_report",
-    "build_report_from_spec",
     "code_version",
     "COMPLETE_STATUSES",
 ]
@@ -46,10 +45,6 @@ COMPLETE_STATUSES = frozenset({"done", "complete", "completed", "finished", "suc
 RUN_COLUMNS = ["stage", "kind", "condition", "seed", "run_key", "status", "total_timesteps", "eval_return",
                "eval_episode_length", *F.SWEEP_PARAMS]
 FAMILY = {"return": "eval_return", "episode_length": "eval_episode_length"}
-
-
-class ReportSourceUnavailable(RuntimeError):
-    """The run-store reader (``sdo.orchestrate.report_source``) is not available."""
 
 
 class NothingToReport(LookupError):
@@ -729,30 +724,3 @@ def _render_index(study, artifacts, files, missing, paired, provenance, runs, he
         parts.append("<h2>Provenance</h2><pre>" + e(_dump_json(provenance)) + "</pre>")
     parts.append("</body></html>\n")
     return "\n".join(parts)
-
-
-# ----------------------------------------------------------------------------------- spec entry
-def build_report_from_spec(spec_path: str | os.PathLike | None, out_dir: str | os.PathLike | None = None,
-                           store: str | os.PathLike | None = None, *, experiment: str | None = None,
-                           overrides: Sequence[str] = (), **kwargs: Any) -> ReportResult:
-    """Report for a study spec (or an MLflow experiment) via the run store.
-
-    Contract with the engine (filled by the integrator): ``sdo.orchestrate.report_source.collect_study(
-    spec_path=..., store=..., experiment=..., overrides=...)`` returns ``(tables: StudyTables, study: str,
-    provenance: dict)``; ``overrides`` are the ``--set PATH=VALUE`` strings the runs were planned with.  It is imported lazily, so ``analysis`` itself never imports the engine.
-    ``out_dir`` defaults to ``reports/<study>``.
-    """
-    try:
-        from sdo.orchestrate.report_source import collect_study  # type: ignore[import-not-found]
-    except ImportError as err:
-        raise ReportSourceUnavailable(
-            "study reports need sdo.orchestrate.report_source.collect_study (the run-store reader), "
-            f"which is not available ({err}); use `sdo-report --tables DIR` or `sdo-report paired FILE.csv`"
-        ) from None
-    got = collect_study(spec_path=spec_path, store=store, experiment=experiment, overrides=list(overrides))
-    if isinstance(got, Mapping):
-        tables, study, prov = got["tables"], got["study"], got.get("provenance", {})
-    else:
-        tables, study, prov = got
-    out = Path(out_dir) if out_dir is not None else Path("reports") / str(study)
-    return build_report(tables, out, study=str(study), provenance=prov, **kwargs)

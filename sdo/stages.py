@@ -68,7 +68,7 @@ def _write_file_artifact(ctx: RunContext, name: str, writer, *, log: bool = Fals
 @register_stage("dataset")
 def run_dataset(ctx: RunContext) -> dict:
     """Build the corpus (pybullet's DeepMimic clips, or an exported file) and store it as one file."""
-    from sdo.data.dataset import build_dataset
+    from sdo.data.build import build_dataset
 
     ds = build_dataset(ctx.cfg.data)
     sha = ds.sha256()

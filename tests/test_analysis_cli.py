@@ -15,7 +15,7 @@ TABLE5 = "seed,baseline,sdo\n0,16.3528,16.8431\n1,16.5289,17.2013\n2,16.4688,16.
 
 
 def cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "analysis.cli", *map(str, args)], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "sdo.orchestrate.report_cli", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, timeout=120)
 
 
@@ -116,3 +116,11 @@ def test_report_from_tables_dir(tmp_path):
     assert "missing: spearman" in r.stdout
     r2 = cli("--tables", src, "--out", out, "--n-boot", "300")
     assert "built 0" in r2.stdout
+
+
+def test_analysis_alone_refuses_a_spec_in_one_line(tmp_path):
+    # analysis never imports the engine: a spec's report is the sdo-report command's (sdo.orchestrate.report_cli)
+    spec = tmp_path / "study.yaml"
+    spec.write_text("study: x\n")
+    r = subprocess.run([sys.executable, "-m", "analysis.cli", str(spec)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "sdo.orchestrate.report_cli" in r.stderr

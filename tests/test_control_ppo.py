@@ -3,6 +3,7 @@
 Every training call below runs the same jitted, vmapped chunk (2 runs x 32 envs x 16 steps, 5 updates a
 chunk): references, priors and SDO parameters are traced inputs, so nothing recompiles between tests.
 """
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -53,7 +54,7 @@ def setup():
     valid = np.ones(L, bool)
     valid[:3] = False
     prior = Prior(tq, tv, np.linspace(0.0, 1.5, L), np.linspace(0.5, 0.0, L), valid, np.full(11, 0.2), np.ones(10))
-    prior0 = prior._replace(E_lat=np.zeros(L), E_ref=np.zeros(L))
+    prior0 = dataclasses.replace(prior, E_lat=np.zeros(L), E_ref=np.zeros(L))
     nan_ref = ref._replace(qvel=ref.qvel + 1e30)
     params = dict(base=env.make_params([ref]), prior=env.make_params([ref], prior),
                   zeroE=env.make_params([ref], prior0), nan=env.make_params([nan_ref]))

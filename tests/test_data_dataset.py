@@ -10,7 +10,8 @@ mujoco = pytest.importorskip("mujoco")
 pytest.importorskip("pybullet_data")
 
 from sdo.config import DatasetConfig, ReferenceConfig, RolesConfig
-from sdo.data.dataset import DatasetError, MotionDataset, build_dataset, default_dataset_config
+from sdo.data.build import build_dataset, default_dataset_config
+from sdo.data.dataset import DatasetError, MotionDataset
 from sdo.data.humanoid import load_model
 
 
@@ -158,7 +159,7 @@ def _roles(**kw):
 
 
 def test_role_overlap_is_an_error(ds):
-    from sdo.data.dataset import resolve_roles
+    from sdo.data.build import resolve_roles
     with pytest.raises(DatasetError, match="clip 'walk' is in both 'pretrain' and 'validation'"):
         resolve_roles(_roles(), ds.trajectories)
     ok = resolve_roles(_roles(allow_overlap=[("validation", "pretrain")]), ds.trajectories)

@@ -163,7 +163,8 @@ def test_block_bootstrap_respects_clips_and_blocks():
 
 def test_roles_refuse_calibration_on_formal_clips():
     from sdo.config import ReferenceConfig
-    from sdo.data.dataset import DatasetError, resolve_roles
+    from sdo.data.build import resolve_roles
+    from sdo.data.dataset import DatasetError
 
     trajs = {n: SimpleNamespace(collection=c) for n, c in
              (("walk", "deepmimic"), ("run", "deepmimic"), ("jump", "deepmimic"), ("0walk_forward", "walker"),

@@ -185,7 +185,7 @@ def test_help_lists_subcommands_and_every_option_has_help():
 
 def test_sdo_report_on_a_store_without_the_study_exits_1(tmp_path):
     d = _workdir(tmp_path)
-    r = _cli(d, "pipeline.yaml", module="analysis.cli")
+    r = _cli(d, "pipeline.yaml", module="sdo.orchestrate.report_cli")
     assert r.returncode == 1, r.stdout + r.stderr
     assert r.stderr.count("\n") == 1 and "holds no run of study 'sdo-test'" in r.stderr
     assert "run `sdo-run pipeline.yaml` first" in r.stderr

@@ -200,7 +200,7 @@ def test_checkout_stays_clean_and_the_log_is_short(reference):
         assert any(f"] {phase}" in ln or ln.startswith(f"{phase}:") for ln in lines), phase
     assert any("env-steps/s" in ln and "ETA" in ln for ln in lines)
     good = (d / "reports" / STUDY / "paired.json").read_bytes()
-    r = subprocess.run([sys.executable, "-m", "analysis.cli", "experiments/quickstart.yaml", "--set",
+    r = subprocess.run([sys.executable, "-m", "sdo.orchestrate.report_cli", "experiments/quickstart.yaml", "--set",
                         "formal.ppo.total_timesteps=8192"], cwd=d, env=_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "kept" in r.stdout.splitlines()[0] and (d / "reports" / f"{STUDY}.incomplete" / "index.html").is_file()

@@ -1,7 +1,8 @@
 """The motion corpus: DeepMimic humanoid (MuJoCo), clip loader, FK, checks, references, dataset file.
 
-Importing this package is cheap (numpy only); heavier modules load on use.
+Importing this package is cheap (numpy only): it holds the types and the file format
+(``sdo.data.dataset``); building the corpus is ``sdo.data.build`` (scipy, mujoco, pybullet_data).
 """
-from sdo.data.dataset import Layout, MotionDataset, Trajectory, build_dataset, default_dataset_config
+from sdo.data.dataset import DatasetError, Layout, MotionDataset, Trajectory
 
-__all__ = ["Layout", "MotionDataset", "Trajectory", "build_dataset", "default_dataset_config"]
+__all__ = ["DatasetError", "Layout", "MotionDataset", "Trajectory"]

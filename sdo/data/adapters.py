@@ -19,9 +19,13 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+import mujoco
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 from sdo.data.dataset import DatasetError, Layout, Trajectory
+from sdo.data.kinematics import (Poses, finite_diff_qvel, poses_to_trajectory, quat_continuous, rot_to_wxyz,
+                                 site_velocities, wxyz_to_rot)
 
 LOCO_KEYS = ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "site_xpos", "site_xmat", "split_points")
 BM_KEYS = ("fps", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w")
@@ -55,8 +59,6 @@ def _atomic_savez(path: Path, arrays: dict) -> None:
 # -------------------------------------------------------------------------------------- LocoMuJoCo
 def write_locomujoco(path: str | Path, trajs: list[Trajectory], model, layout: Layout) -> None:
     """Write trajectories of our model in LocoMuJoCo's layout (cvel and subtree_com from MuJoCo)."""
-    import mujoco  # noqa: PLC0415
-
     if not trajs:
         raise AdapterError(f"{path}: nothing to write")
     d = mujoco.MjData(model)
@@ -93,8 +95,6 @@ def write_locomujoco(path: str | Path, trajs: list[Trajectory], model, layout: L
 def read_locomujoco(path: str | Path, layout: Layout, collection: str = "external",
                     name: str | None = None) -> list[Trajectory]:
     """Read a LocoMuJoCo trajectory file recorded on a model with our layout."""
-    from sdo.data.kinematics import site_velocities  # noqa: PLC0415
-
     path = Path(path)
     z = _load_npz(path)
     missing = [k for k in LOCO_KEYS if k not in z]
@@ -149,10 +149,6 @@ def read_beyondmimic(path: str | Path, layout: Layout, model, collection: str = 
     (SLERP for the base orientation) and velocities recomputed by finite differences. Body and site
     poses are recomputed by our model's forward kinematics (the file's bodies are another robot's).
     """
-    from scipy.spatial.transform import Rotation, Slerp  # noqa: PLC0415
-
-    from sdo.data.kinematics import Poses, finite_diff_qvel, poses_to_trajectory, quat_continuous, rot_to_wxyz, wxyz_to_rot  # noqa: PLC0415,E501
-
     path = Path(path)
     z = _load_npz(path)
     missing = [k for k in BM_KEYS if k not in z]

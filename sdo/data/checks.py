@@ -2,9 +2,15 @@
 and a kinematic replay in MuJoCo (set qpos, ``mj_kinematics``, compare with the stored FK)."""
 from __future__ import annotations
 
+import csv
+import io
+
+import mujoco
 import numpy as np
 
 from sdo.data.dataset import Layout, Trajectory
+from sdo.data.humanoid import load_model
+from sdo.data.kinematics import forward_kinematics
 
 STANCE_HEIGHT = 0.05  # m: a foot whose sole site is lower than this is "in contact" (stance)
 PENETRATION = -0.01  # m
@@ -20,10 +26,6 @@ COLUMNS = ("name", "collection", "frames", "duration_s", "stance_frac", "stance_
 
 
 def check_trajectory(tr: Trajectory, model, layout: Layout) -> dict:
-    import mujoco  # noqa: PLC0415
-
-    from sdo.data.kinematics import forward_kinematics  # noqa: PLC0415
-
     sites = list(layout.site_names)
     feet = [sites.index("right_foot"), sites.index("left_foot")]
     fz = tr.site_xpos[:, feet, 2]
@@ -70,8 +72,6 @@ def check_trajectory(tr: Trajectory, model, layout: Layout) -> dict:
 
 
 def check_dataset(ds, model=None) -> list[dict]:
-    from sdo.data.humanoid import load_model  # noqa: PLC0415
-
     model = model if model is not None else load_model(ds.model_xml)
     return [check_trajectory(ds.trajectories[n], model, ds.layout) for n in ds.trajectories]
 
@@ -82,9 +82,6 @@ def table_markdown(rows: list[dict]) -> str:
 
 
 def table_csv(rows: list[dict]) -> str:
-    import csv  # noqa: PLC0415
-    import io  # noqa: PLC0415
-
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(COLUMNS), lineterminator="\n")
     w.writeheader()

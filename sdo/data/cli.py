@@ -14,6 +14,17 @@ import json
 import sys
 from pathlib import Path
 
+import yaml
+from pydantic import ValidationError
+
+from sdo.config import DatasetConfig
+from sdo.data.build import build_dataset, default_dataset_config
+from sdo.data.checks import check_dataset, summary, table_csv, table_markdown
+from sdo.data.clips import load_collection_clips
+from sdo.data.dataset import DatasetError, MotionDataset, _atomic_write_text
+from sdo.data.humanoid import build_humanoid_xml, layout_from_model, load_model
+from sdo.data.reference import build_reference
+
 
 class CLIError(Exception):
     pass
@@ -23,11 +34,6 @@ def spec_dataset_config(path: str | Path):
     """The ``data:`` mapping of a spec's (first) ``kind: dataset`` stage, validated as a DatasetConfig.
 
     A spec holds either a single stage (top-level ``kind:``) or a ``stages:`` list of them."""
-    import yaml  # noqa: PLC0415
-    from pydantic import ValidationError  # noqa: PLC0415
-
-    from sdo.config import DatasetConfig  # noqa: PLC0415
-
     path = Path(path)
     try:
         doc = yaml.safe_load(path.read_text())
@@ -65,19 +71,12 @@ def spec_dataset_config(path: str | Path):
 
 
 def _dataset(args):
-    from sdo.data.dataset import MotionDataset, build_dataset, default_dataset_config  # noqa: PLC0415
-
     if getattr(args, "dataset", None):
         return MotionDataset.load(args.dataset)
     return build_dataset(default_dataset_config())
 
 
 def cmd_list(args) -> int:
-    from sdo.data.clips import load_collection_clips  # noqa: PLC0415
-    from sdo.data.dataset import default_dataset_config  # noqa: PLC0415
-    from sdo.data.humanoid import build_humanoid_xml, layout_from_model, load_model  # noqa: PLC0415
-    from sdo.data.reference import build_reference  # noqa: PLC0415
-
     cfg = default_dataset_config()
     clips = load_collection_clips(cfg.collections)
     model = load_model(build_humanoid_xml())
@@ -110,12 +109,8 @@ def cmd_list(args) -> int:
 
 
 def cmd_check(args) -> int:
-    from sdo.data.checks import check_dataset, summary, table_csv, table_markdown  # noqa: PLC0415
-
     rows = check_dataset(_dataset(args))
     if args.output:
-        from sdo.data.dataset import _atomic_write_text  # noqa: PLC0415
-
         out = Path(args.output)
         _atomic_write_text(out, table_csv(rows))
         _atomic_write_text(out.with_suffix(".md"), "# sdo-data check\n\n" + table_markdown(rows)
@@ -129,7 +124,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from sdo.data.plot import plot_trajectory  # noqa: PLC0415
+    from sdo.data.plot import plot_trajectory  # noqa: PLC0415 (matplotlib: only this command draws)
 
     ds = _dataset(args)
     key = args.clip
@@ -147,12 +142,8 @@ def cmd_plot(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from sdo.data.dataset import build_dataset, default_dataset_config  # noqa: PLC0415
-
     if args.default == bool(args.spec):
         raise CLIError("export needs exactly one of SPEC or --default")
-    from sdo.data.dataset import DatasetError  # noqa: PLC0415
-
     cfg = default_dataset_config() if args.default else spec_dataset_config(args.spec)
     try:
         ds = build_dataset(cfg)
@@ -198,8 +189,6 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse already printed its one-line usage error
         return int(exc.code or 0)
-    from pydantic import ValidationError  # noqa: PLC0415
-
     try:
         return args.fn(args)
     except (CLIError, ValueError, OSError, KeyError, ValidationError) as exc:

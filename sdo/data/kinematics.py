@@ -10,10 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from sdo.data.clips import CLIP_COLUMNS, RawClip
+from sdo.data.dataset import Trajectory
 from sdo.data.humanoid import EULER_ORDER, R_C, REVOLUTE, SPHERICAL, hinge_body, hinge_names
 
 _RC = Rotation.from_matrix(R_C)
@@ -279,8 +281,6 @@ class FK:
 
 def forward_kinematics(model, qpos: np.ndarray) -> FK:
     """``mj_kinematics`` per frame: body and site poses, and each geom's lowest point (for the floor)."""
-    import mujoco  # noqa: PLC0415
-
     d = mujoco.MjData(model)
     T = len(qpos)
     xpos = np.zeros((T, model.nbody, 3))
@@ -340,8 +340,6 @@ def with_floor(p: Poses, model) -> Poses:
 def poses_to_trajectory(p: Poses, model, name: str, collection: str, loop: bool, source_fps: float,
                         floor: bool = True):
     """Finish a motion: optional floor shift, qvel by finite differences, FK, site velocities."""
-    from sdo.data.dataset import Trajectory  # noqa: PLC0415
-
     if floor:
         p = with_floor(p, model)
     qpos = p.qpos()

@@ -36,7 +36,7 @@ def study_outcome(spec_path, overrides, st: RunStore, *, report: bool, report_di
             stream.write("writing: the study report (figures, tables, paired statistics)\n")
             stream.flush()
         try:
-            from analysis.report import build_report_from_spec
+            from .report_source import build_report_from_spec
 
             res = build_report_from_spec(str(spec_path), out_dir=report_dir, store=str(st.root),
                                          overrides=list(overrides or ()))

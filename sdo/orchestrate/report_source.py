@@ -1,4 +1,4 @@
-"""Read a study's results out of the run store into ``analysis.report.StudyTables``.
+"""Read a study's results out of the run store into ``analysis.report.StudyTables``, and build its report.
 
 ``sdo-report SPEC`` plans the study (no execution) to learn which run key belongs to which
 stage / condition / seed, then reads each run's ``results.json``, ``metrics.jsonl`` and artifacts.
@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import importlib.metadata as md
 import json
+import os
 import platform
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import pandas as pd
+
+from analysis.report import NothingToReport, ReportResult, StudyTables, build_report
 
 from sdo.study import CONTROL_KINDS, SWEPT, resolve_sdo
 
@@ -148,8 +151,6 @@ def _plan_for_store(study, rs: RunStore):
 def collect_study(spec_path: str | None = None, store: str | None = None, experiment: str | None = None,
                   overrides=()):
     """Return ``(StudyTables, study_name, provenance)`` for a spec (or an MLflow experiment)."""
-    from analysis.report import StudyTables
-
     rs = RunStore(store or "runs")
     if spec_path is None:
         return _collect_experiment(experiment, rs)
@@ -159,8 +160,6 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
         raise ValueError(str(e)) from None
     plan = _plan_for_store(study, rs)
     if not any(r.key and rs.run(r.key).exists() for r in plan.runs):
-        from analysis.report import NothingToReport
-
         sets = "".join(f" --set {o}" for o in overrides)
         store_arg = "" if store in (None, "runs") else f" --store {store}"
         raise NothingToReport(f"{spec_path}: the store {rs.root}/ holds no run of study '{study.name}' with these "
@@ -195,10 +194,8 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
 
 def _collect_experiment(experiment: str, rs: RunStore):
     """Read the run keys an MLflow experiment holds, then the same store."""
-    import mlflow
-    from mlflow.tracking import MlflowClient
-
-    from analysis.report import StudyTables
+    import mlflow  # noqa: PLC0415 (MLflow's import costs seconds; only --experiment reads it)
+    from mlflow.tracking import MlflowClient  # noqa: PLC0415
 
     client = MlflowClient()
     exp = client.get_experiment_by_name(experiment)
@@ -223,3 +220,16 @@ def _collect_experiment(experiment: str, rs: RunStore):
     tables = StudyTables(runs=pd.DataFrame(rows) if rows else None, curves=pd.DataFrame(curves) if curves else None)
     return tables, experiment, {"experiment": experiment, "tracking_uri": mlflow.get_tracking_uri(),
                                 "code_version": _code_version(), "packages": _versions()}
+
+
+def build_report_from_spec(spec_path: str | os.PathLike | None, out_dir: str | os.PathLike | None = None,
+                           store: str | os.PathLike | None = None, *, experiment: str | None = None,
+                           overrides: Sequence[str] = (), **kwargs: Any) -> ReportResult:
+    """The report of a study spec (or an MLflow experiment) from the run store: :func:`collect_study`'s
+    tables into ``analysis.report.build_report``. ``overrides`` are the ``--set PATH=VALUE`` strings
+    the runs were planned with; ``out_dir`` defaults to ``reports/<study>``."""
+    tables, study, prov = collect_study(spec_path=None if spec_path is None else str(spec_path),
+                                        store=None if store is None else str(store), experiment=experiment,
+                                        overrides=list(overrides))
+    out = Path(out_dir) if out_dir is not None else Path("reports") / str(study)
+    return build_report(tables, out, study=str(study), provenance=prov, **kwargs)
