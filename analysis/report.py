@@ -41,7 +41,7 @@ __all__ = [
     "COMPLETE_STATUSES",
 ]
 
-COMPLETE_STATUSES = frozenset({"done", "complete", "completed", "finished", "success", "succeeded", "ok"})
+COMPLETE_STATUSES = frozenset({"done"})  # the engine's one finished status (sdo.orchestrate.store)
 RUN_COLUMNS = ["stage", "kind", "condition", "seed", "run_key", "status", "total_timesteps", "eval_return",
                "eval_episode_length", *F.SWEEP_PARAMS]
 FAMILY = {"return": "eval_return", "episode_length": "eval_episode_length"}

@@ -165,14 +165,18 @@ class CalibrationConfig(Strict):
     # block length (windows) of the block bootstrap of the within-clip / pooled Spearman table;
     # 0 = the horizon M (n_fut): windows further apart than M share no future frame
     bootstrap_block: int = Field(0, ge=0)
+    # lambda_ref of E_SDO = E_lat + lambda_ref E_ref (Eq. 4) in the energy-error table (Sec. 4.5, Fig. 4);
+    # the paper's Eq. 23 value
+    lambda_ref: float = Field(2.0, ge=0)
 
     @model_serializer(mode="wrap")
     def _identity_stable(self, handler):
-        # fields added by issue 18 stay out of the dump while at their defaults (stored run keys stay)
+        # fields added after runs were stored stay out of the dump while at their defaults (stored run keys stay)
         out = handler(self)
         if isinstance(out, dict):
             defaults = {"sanity_tau_distance": [0.5, 4.0, 16.0], "sanity_goal_tau": 0.5,
-                        "sanity_min_agreement": 0.9, "forecast_ridge_alpha": 1.0, "bootstrap_block": 0}
+                        "sanity_min_agreement": 0.9, "forecast_ridge_alpha": 1.0, "bootstrap_block": 0,
+                        "lambda_ref": 2.0}
             for k, v in defaults.items():
                 if out.get(k) == v:
                     out.pop(k, None)
@@ -218,17 +222,22 @@ class EnvConfig(Strict):
     # Warp (needs warp-lang and a CUDA GPU; about 3x the JAX rate at 4 / 4 iterations on one H100).
     # Unset stays out of the resolved config, so runs stored before the field existed keep their keys
     backend: Literal["jax", "warp"] | None = None
+    # a reset draws its start frame so that at least min(reset_margin, L // 2) reference frames follow it
+    # (an episode never starts at the reference's end; sdo/control/env.py)
+    reset_margin: int = Field(50, ge=0)
     mimic: MimicConfig = Field(default_factory=MimicConfig)
 
     @model_serializer(mode="wrap")
     def _identity_stable(self, handler):
-        # a field added after runs were stored stays out of the dump while unset, so the resolved
-        # config, and with it every stored run's key, is what it was before the field existed
+        # fields added after runs were stored stay out of the dump while unset (or at their default), so
+        # the resolved config, and with it every stored run's key, is what it was before they existed
         out = handler(self)
         if isinstance(out, dict):
             for k in ("solver", "backend"):
                 if out.get(k) is None:
                     out.pop(k, None)
+            if out.get("reset_margin") == 50:
+                out.pop("reset_margin", None)
         return out
 
 

@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from sdo.energy import reliability  # Eq. 14 is sdo.energy's; re-exported with the reward terms
+
 EPS = 1e-6  # the epsilon of Eqs. 15-16
 
 __all__ = [
@@ -21,6 +23,7 @@ __all__ = [
     "state_distance",
     "agreement",
     "sdo_bonus",
+    "quat_angle",
     "reliability",
     "total_reward",
 ]
@@ -40,27 +43,14 @@ def _xp(*arrays: Any):
     return np
 
 
-def _reliability_local(E_lat, E_ref, lambda_ref, tau_energy):
-    """Eq. 14: ``c = exp(-E_lat/tau) * exp(-lambda_ref*E_ref/tau) = exp(-(E_lat + lambda_ref*E_ref)/tau)``.
-
-    Local fallback used only while ``sdo.energy`` (which owns Eq. 14) does not exist.
-    """
-    xp = _xp(E_lat, E_ref, lambda_ref, tau_energy)
-    return xp.exp(-(E_lat + lambda_ref * E_ref) / tau_energy)
-
-
-try:  # Eq. 14 is owned by sdo.energy; prefer it once it lands.
-    from sdo.energy import reliability as reliability  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - depends on the other layer's progress
-    reliability = _reliability_local
-
-
-def _quat_angle(u, u_hat, xp):
-    """Sign-invariant angle between (normalised) unit quaternions, ``2 arccos(|<u, u_hat>|)`` (Eq. 17).
+def quat_angle(u, u_hat):
+    """Sign-invariant angle between (normalised) unit quaternions, ``2 arccos(|<u, u_hat>|)`` (Eq. 17;
+    also MimicReward's quaternion term, the env's orientation termination and the prior's error).
 
     Both quaternions are normalised (norm floored at ``EPS``); the absolute inner product is clipped to
-    [0, 1] inside ``arccos`` so rounding can never produce NaN.
+    [0, 1] inside ``arccos`` so rounding can never produce NaN. numpy or jax arrays.
     """
+    xp = _xp(u, u_hat)
     u = u / xp.maximum(xp.linalg.norm(u, axis=-1, keepdims=True), EPS)
     u_hat = u_hat / xp.maximum(xp.linalg.norm(u_hat, axis=-1, keepdims=True), EPS)
     dot = xp.clip(xp.abs(xp.sum(u * u_hat, axis=-1)), 0.0, 1.0)
@@ -98,7 +88,7 @@ def state_distance(q_sim, qd_sim, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx, w
     e_vel = (qd_sim - qd_hat) / (s_qd + EPS)
     d_vel = xp.mean(e_vel**2, axis=-1)  # Eq. 16
     if quat_idx.shape[0]:
-        ang = _quat_angle(q_sim[..., quat_idx], q_hat[..., quat_idx], xp)  # (..., blocks)
+        ang = quat_angle(q_sim[..., quat_idx], q_hat[..., quat_idx])  # (..., blocks)
         d_rot = xp.mean(ang, axis=-1)  # Eq. 17
     else:
         d_rot = xp.zeros_like(d_pos)

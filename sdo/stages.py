@@ -186,9 +186,10 @@ def run_calibration(ctx: RunContext) -> dict:
     ctx.write_artifact("prior_sanity_dist.csv", pd.DataFrame(dist).to_csv(index=False))
     ctx.progress(2, 5)
     # energy-error analysis on the validation subset (Fig. 4), pooled and within each clip, block
-    # bootstrap; lambda_ref of the paper's Eq. 23 for E_SDO
+    # bootstrap; E_SDO with the spec's calibration.lambda_ref (default: the paper's Eq. 23 value)
     val = ds.role("validation")
-    table, within = energy_error_tables(val, ds.layout, bundle, cal, 2.0, ccfg, names=list(ds.roles["validation"]))
+    table, within = energy_error_tables(val, ds.layout, bundle, cal, ccfg.lambda_ref, ccfg,
+                                        names=list(ds.roles["validation"]))
     ctx.write_artifact("spearman.csv", table.to_csv(index=False), log=True)
     ctx.write_artifact("spearman_within.csv", within.to_csv(index=False), log=True)
     ctx.progress(3, 5)

@@ -107,7 +107,6 @@ def test_reliability_eq14():
     c = R.reliability(E_lat, E_ref, 2.0, 1.0)
     np.testing.assert_allclose(c, np.exp(-(E_lat + 2.0 * E_ref)), rtol=1e-12)
     assert c[0] == 1.0
-    np.testing.assert_allclose(R._reliability_local(E_lat, E_ref, 2.0, 0.5), np.exp(-(E_lat + 2 * E_ref) / 0.5))
 
 
 def test_total_reward_eq6():

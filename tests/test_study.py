@@ -36,3 +36,12 @@ def test_prior_filename_and_roles():
     assert control_references(["x"], roles, "formal") == ["x"]
     with pytest.raises(ValueError, match="not a control stage"):
         control_role("pretrain")
+
+
+def test_spec_fields_added_later_keep_run_keys():
+    # fields at their default stay out of the resolved config (the run keys of stored runs stay)
+    from sdo.config import CalibrationConfig, EnvConfig
+
+    assert "reset_margin" not in EnvConfig().model_dump() and EnvConfig(reset_margin=10).model_dump()["reset_margin"] == 10
+    assert "lambda_ref" not in CalibrationConfig().model_dump()
+    assert CalibrationConfig(lambda_ref=1.0).model_dump()["lambda_ref"] == 1.0

@@ -134,7 +134,7 @@ DEFAULT_WARP_WORLDS = 65_536
 
 
 def _err(msg: str) -> ValueError:
-    return ValueError(f"sdo/control/env.py: {msg}")
+    return ValueError(f"ImitationEnv: {msg}")
 
 
 def kinematic_reference(mj_model: mujoco.MjModel, qpos: np.ndarray, dt: float,
@@ -180,24 +180,18 @@ def reference_from_trajectory(traj: Any) -> ReferenceArrays:
     return ReferenceArrays(traj.qpos, traj.qvel, traj.site_xpos, traj.site_xmat, traj.site_cvel)
 
 
-def _quat_angle(u, v):
-    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-6)
-    v = v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
-    return 2.0 * jnp.arccos(jnp.clip(jnp.abs(jnp.sum(u * v, axis=-1)), 0.0, 1.0))
-
-
 class ImitationEnv:
     """See the module docstring. ``layout`` needs ``nq, nv, quat_blocks, pos_idx, site_names, main_site``."""
 
     def __init__(self, cfg: EnvConfig, model_xml: str, layout: Any,
                  references: Sequence[ReferenceArrays | Any],
                  priors: Sequence[Any] | Any | None = None, *,
-                 reset_margin: int = 50, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+                 reset_margin: int | None = None, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
                  worlds: int | None = None, graph_mode: str | None = None):
         self.cfg = cfg
         self.backend = cfg.backend or "jax"
         self.layout = layout
-        self.reset_margin = int(reset_margin)
+        self.reset_margin = int(cfg.reset_margin if reset_margin is None else reset_margin)  # tests override it
         self.distance_weights = tuple(float(w) for w in distance_weights)
         mj = mujoco.MjModel.from_xml_string(model_xml)
         mj.opt.timestep = cfg.physics_dt
@@ -431,11 +425,11 @@ class ImitationEnv:
         r_mimic = jnp.where(finite, r_mimic, 0.0)
 
         bonus, c, agree = self.sdo_terms(p, qpos, qvel, traj, t1, finite, sdo)
-        reward = jnp.where(sdo.beta > 0, r_mimic + bonus, r_mimic)  # Eq. 6; beta = 0 -> exactly r_mimic
+        reward = jnp.where(sdo.beta > 0, sdo_reward.total_reward(r_mimic, bonus), r_mimic)  # Eq. 6; beta = 0 -> exactly r_mimic
 
         z = qpos[2]
         bad_h = (z < p.z_lo[traj] - cfg.height_tolerance) | (z > p.z_hi[traj] + cfg.height_tolerance)
-        bad_o = _quat_angle(qpos[3:7], ref.qpos[3:7]) > cfg.orientation_tolerance
+        bad_o = sdo_reward.quat_angle(qpos[3:7], ref.qpos[3:7]) > cfg.orientation_tolerance
         terminated = bad_h | bad_o | ~finite
         step1 = info["step"] + 1
         truncated = (step1 >= cfg.episode_steps) | (t1 >= L - 1)

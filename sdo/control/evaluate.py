@@ -78,7 +78,7 @@ def evaluate(policy_params: Any, obs_stats: RunningStats, env: ImitationEnv, n_e
     deterministic = True
     if eval_cfg is not None:
         if eval_cfg.beta_eval != 0.0:
-            raise ValueError(f"sdo/control/evaluate.py: EvalConfig.beta_eval={eval_cfg.beta_eval}; the common "
+            raise ValueError(f"evaluate: EvalConfig.beta_eval={eval_cfg.beta_eval}; the common "
                              "evaluator scores MimicReward only (beta_eval must be 0)")
         n_envs, steps, deterministic = eval_cfg.num_envs, eval_cfg.steps, eval_cfg.deterministic
     key = (id(env), n_envs, steps, activation, normalize, deterministic)

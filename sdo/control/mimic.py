@@ -32,6 +32,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from sdo.config import MimicConfig
+from sdo.reward import quat_angle
 
 __all__ = ["MimicState", "mimic_reward", "max_mimic_reward", "site_velocity", "rotation_angle"]
 
@@ -55,12 +56,6 @@ def rotation_angle(R):
     """Geodesic angle of rotation matrices (..., 3, 3), from the trace (clipped, NaN-free)."""
     tr = R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2]
     return jnp.arccos(jnp.clip((tr - 1.0) * 0.5, -1.0, 1.0))
-
-
-def _quat_angle(u, v):
-    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-6)
-    v = v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
-    return 2.0 * jnp.arccos(jnp.clip(jnp.abs(jnp.sum(u * v, axis=-1)), 0.0, 1.0))
 
 
 def site_velocity(site_xpos, cvel_body, subtree_com_root):
@@ -95,7 +90,7 @@ def mimic_reward(cfg: MimicConfig, sim: MimicState, ref: MimicState, pos_idx, qu
     e_q = sim.qpos[pos_idx] - ref.qpos[pos_idx]
     d_qpos = jnp.mean(e_q**2)
     if len(quat_idx):
-        d_qpos = d_qpos + jnp.mean(_quat_angle(sim.qpos[quat_idx], ref.qpos[quat_idx]))
+        d_qpos = d_qpos + jnp.mean(quat_angle(sim.qpos[quat_idx], ref.qpos[quat_idx]))
     d_qvel = jnp.mean((sim.qvel - ref.qvel) ** 2)
     s_pos, s_rot, s_ang, s_lin = _relative(sim)
     r_pos, r_rot, r_ang, r_lin = _relative(ref)

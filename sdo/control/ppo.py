@@ -391,17 +391,17 @@ def restore_runner(template: Any, data: bytes) -> RunnerState:
     d = serialization.msgpack_restore(data)
     expect = sum(not _derived(path) for path, _ in flat)
     if len(d) != expect:
-        raise ValueError(f"sdo/control/ppo.py restore_runner: checkpoint has {len(d)} leaves, expected {expect}")
+        raise ValueError(f"restore_runner: checkpoint has {len(d)} leaves, expected {expect}")
     out = []
     for i, (path, t) in enumerate(flat):
         if _derived(path):
             out.append(jnp.zeros(t.shape, t.dtype))
             continue
         if str(i) not in d:
-            raise ValueError(f"sdo/control/ppo.py restore_runner: leaf {i} ({jax.tree_util.keystr(path)}) missing")
+            raise ValueError(f"restore_runner: leaf {i} ({jax.tree_util.keystr(path)}) missing")
         x = np.asarray(d[str(i)])
         if x.shape != tuple(t.shape) or x.dtype != np.dtype(t.dtype):
-            raise ValueError(f"sdo/control/ppo.py restore_runner: leaf {i} is {x.shape}/{x.dtype}, "
+            raise ValueError(f"restore_runner: leaf {i} is {x.shape}/{x.dtype}, "
                              f"expected {tuple(t.shape)}/{np.dtype(t.dtype)}")
         out.append(jnp.asarray(x))
     return jax.tree_util.tree_unflatten(treedef, out)
@@ -480,7 +480,7 @@ def train_many(cfg: PPOConfig, env: ImitationEnv, rngs: jax.Array, sdo: SDOParam
     p = env.params if env_params is None else env_params
     n_runs = int(np.shape(sdo.beta)[0])
     if rngs.shape[0] != n_runs:
-        raise ValueError(f"sdo/control/ppo.py train_many: {rngs.shape[0]} rngs for {n_runs} SDO parameter sets")
+        raise ValueError(f"train_many: {rngs.shape[0]} rngs for {n_runs} SDO parameter sets")
     total = cfg.num_updates if num_updates is None else int(num_updates)
     if runner is None:
         runner = trainer.compiled_init(True)(rngs, p)

@@ -32,6 +32,7 @@ from sdo.model.forecast import eval_windows, predictor_forecast
 from sdo.model.train import PredictorBundle
 from sdo.model.windows import clip_states
 from sdo.prior.calibrate import Calibration
+from sdo.reward import quat_angle
 
 COLUMNS = ["horizon", "energy", "rho", "ci_low", "ci_high", "n"]
 
@@ -48,11 +49,7 @@ def composite_error(pred, true, nq: int, quat_blocks, pos_idx, s_q, s_qd):
         if len(pos_idx) else 0.0
     e_vel = np.mean(((true[..., nq:] - pred[..., nq:]) / (s_qd + energy.EPS)) ** 2, axis=-1)
     if len(qb):
-        u = true[..., qb]  # (..., blocks, 4)
-        v = pred[..., qb]
-        u = u / np.linalg.norm(u, axis=-1, keepdims=True)
-        v = v / np.linalg.norm(v, axis=-1, keepdims=True)
-        e_rot = np.mean(2.0 * np.arccos(np.clip(np.abs(np.sum(u * v, axis=-1)), 0.0, 1.0)), axis=-1)
+        e_rot = np.mean(quat_angle(true[..., qb], pred[..., qb]), axis=-1)  # (..., blocks, 4) -> (...)
     else:
         e_rot = 0.0
     return e_pos + e_vel + e_rot
