@@ -216,7 +216,7 @@ class EnvConfig(Strict):
     ls_iterations: Pos = 4
     # the constraint solver; None keeps the model's own (the exported humanoid's is Newton). CG at 4 / 4
     # is about as far from a converged solve as Newton at 2 / 2 and 20 % faster on an H200
-    # (reports/README.md, Session 6)
+    # (reports/bench/profile_gpu_h200_20261215.jsonl)
     solver: Literal["Newton", "CG"] | None = None
     # the physics implementation (sdo/control/physics.py): MJX's JAX one (None, the default) or MuJoCo
     # Warp (needs warp-lang and a CUDA GPU; about 3x the JAX rate at 4 / 4 iterations on one H100).

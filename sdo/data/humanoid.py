@@ -25,7 +25,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
 from sdo.data.dataset import Layout
@@ -335,11 +334,15 @@ def build_humanoid_xml(urdf_path: str | Path | None = None, hand_contacts: bool 
 
 def load_model(xml: str | None = None):
     """Compile an MJCF string (default: :func:`build_humanoid_xml`) into a ``mujoco.MjModel``."""
+    import mujoco  # noqa: PLC0415 (sdo-run --dry-run lists the clips through this module without MuJoCo)
+
     return mujoco.MjModel.from_xml_string(xml if xml is not None else build_humanoid_xml())
 
 
 def layout_from_model(model, rate_hz: float = 100.0):
     """The :class:`~sdo.data.dataset.Layout` of a compiled model with a free root joint."""
+    import mujoco  # noqa: PLC0415 (as in load_model)
+
     if model.njnt < 1 or model.jnt_type[0] != mujoco.mjtJoint.mjJNT_FREE:
         raise ValueError("model's first joint must be the free root joint")
     names = tuple(model.joint(i).name for i in range(1, model.njnt))
