@@ -51,7 +51,6 @@ from sdo.control.mimic import MimicState, mimic_reward, site_velocity
 
 __all__ = [
     "SDOParams",
-    "PriorArrays",
     "ReferenceArrays",
     "EnvParams",
     "State",
@@ -83,18 +82,6 @@ class SDOParams(NamedTuple):
     @staticmethod
     def stack(items: Sequence["SDOParams"]) -> "SDOParams":
         return SDOParams(*[np.asarray([getattr(p, f) for p in items], np.float32) for f in SDOParams._fields])
-
-
-class PriorArrays(NamedTuple):
-    """One reference's trajectory-bound prior (docs/CONTRACTS.md, sdo.prior)."""
-
-    target_qpos: np.ndarray  # (T, nq)
-    target_qvel: np.ndarray  # (T, nv)
-    E_lat: np.ndarray  # (T,)
-    E_ref: np.ndarray  # (T,)
-    valid: np.ndarray  # (T,) bool
-    s_q: np.ndarray  # (nq,)
-    s_qd: np.ndarray  # (nv,)
 
 
 class ReferenceArrays(NamedTuple):
@@ -147,7 +134,7 @@ DEFAULT_WARP_WORLDS = 65_536
 
 
 def _err(msg: str) -> ValueError:
-    return ValueError(f"sdo/control/env.py: {msg}")
+    return ValueError(f"ImitationEnv: {msg}")
 
 
 def kinematic_reference(mj_model: mujoco.MjModel, qpos: np.ndarray, dt: float,
@@ -193,19 +180,13 @@ def reference_from_trajectory(traj: Any) -> ReferenceArrays:
     return ReferenceArrays(traj.qpos, traj.qvel, traj.site_xpos, traj.site_xmat, traj.site_cvel)
 
 
-def _quat_angle(u, v):
-    u = u / jnp.maximum(jnp.linalg.norm(u, axis=-1, keepdims=True), 1e-6)
-    v = v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
-    return 2.0 * jnp.arccos(jnp.clip(jnp.abs(jnp.sum(u * v, axis=-1)), 0.0, 1.0))
-
-
 class ImitationEnv:
     """See the module docstring. ``layout`` needs ``nq, nv, quat_blocks, pos_idx, site_names, main_site``."""
 
     def __init__(self, cfg: EnvConfig, model_xml: str, layout: Any,
                  references: Sequence[ReferenceArrays | Any],
-                 priors: Sequence[PriorArrays] | PriorArrays | None = None, *,
-                 reset_margin: int = 50, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+                 priors: Sequence[Any] | Any | None = None, *,
+                 reset_margin: int | None = None, distance_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
                  worlds: int | None = None, graph_mode: str | None = None):
         self.cfg = cfg
         self.backend = cfg.backend or "jax"
@@ -213,7 +194,7 @@ class ImitationEnv:
         # the CPU) unless this is set before the first trace (benchmarks/profile_ppo_parts.py measures both)
         self.unroll_substeps = False
         self.layout = layout
-        self.reset_margin = int(reset_margin)
+        self.reset_margin = int(cfg.reset_margin if reset_margin is None else reset_margin)  # tests override it
         self.distance_weights = tuple(float(w) for w in distance_weights)
         mj = mujoco.MjModel.from_xml_string(model_xml)
         mj.opt.timestep = cfg.physics_dt
@@ -277,14 +258,15 @@ class ImitationEnv:
         self.observation_size = int(2 * (mj.nq - 2) + 2 * mj.nv + 2)
 
     # ------------------------------------------------------------------------------------ params
-    def make_params(self, references: Sequence[Any], priors: Sequence[PriorArrays] | PriorArrays | None = None) -> EnvParams:
-        """Pad references (and their priors, aligned by index) to one length; validate shapes."""
+    def make_params(self, references: Sequence[Any], priors: Sequence[Any] | Any | None = None) -> EnvParams:
+        """Pad references (and their priors, aligned by index) to one length; validate shapes. A prior is an
+        ``sdo.prior.Prior`` or any object with its array fields (``sdo.prior.types.PRIOR_ARRAYS``)."""
         refs = [r if isinstance(r, ReferenceArrays) else reference_from_trajectory(r) for r in references]
         if not refs:
             raise _err("references: need at least one reference trajectory")
         nq, nv = self.layout.nq, self.layout.nv
         nsite = len(self.layout.site_names)
-        if isinstance(priors, PriorArrays):
+        if priors is not None and hasattr(priors, "target_qpos"):  # one prior
             priors = [priors]
         if priors is not None and len(priors) != len(refs):
             raise _err(f"priors: {len(priors)} priors for {len(refs)} references")
@@ -450,11 +432,11 @@ class ImitationEnv:
         r_mimic = jnp.where(finite, r_mimic, 0.0)
 
         bonus, c, agree = self.sdo_terms(p, qpos, qvel, traj, t1, finite, sdo)
-        reward = jnp.where(sdo.beta > 0, r_mimic + bonus, r_mimic)  # Eq. 6; beta = 0 -> exactly r_mimic
+        reward = jnp.where(sdo.beta > 0, sdo_reward.total_reward(r_mimic, bonus), r_mimic)  # Eq. 6; beta = 0 -> exactly r_mimic
 
         z = qpos[2]
         bad_h = (z < p.z_lo[traj] - cfg.height_tolerance) | (z > p.z_hi[traj] + cfg.height_tolerance)
-        bad_o = _quat_angle(qpos[3:7], ref.qpos[3:7]) > cfg.orientation_tolerance
+        bad_o = sdo_reward.quat_angle(qpos[3:7], ref.qpos[3:7]) > cfg.orientation_tolerance
         terminated = bad_h | bad_o | ~finite
         step1 = info["step"] + 1
         truncated = (step1 >= cfg.episode_steps) | (t1 >= L - 1)
