@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
 
 from sdo.study import CONDITIONS, SWEPT, SWEPT_SYMBOLS
 
@@ -27,6 +28,7 @@ __all__ = [
     "fig_diagnostic",
     "fig_paired",
     "fig_training_curves",
+    "reward_term_metrics",
     "seed_bands",
     "save_figure",
 ]
@@ -344,19 +346,62 @@ def fig_paired(runs: pd.DataFrame, *, baseline: str = "baseline", treatment: str
 
 # -------------------------------------------------------------------------------- training curves
 CURVE_METRICS = ("train/mimic_return", "train/sdo_bonus", "train/episode_length", "train/sps")
+# per-step means of the reward's terms (sdo.control.ppo: each MimicReward term, the SDO bonus); the
+# gate c and agreement a are logged beside them but are not paid, so the terms panel leaves them out
+REWARD_TERM_PREFIX = "train/reward/"
+REWARD_NOT_PAID = ("train/reward/c", "train/reward/a")
+_TERM_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf",
+                "#bcbd22", "#7f7f7f")
+
+
+def reward_term_metrics(curves: pd.DataFrame) -> list[str]:
+    """The ``train/reward/<term>`` metrics of ``curves`` that are paid to the policy (not c, a), in the
+    order they appear; empty for stores written before the terms were logged."""
+    if curves is None or not len(curves) or "metric" not in curves.columns:
+        return []
+    return [m for m in dict.fromkeys(curves["metric"])
+            if isinstance(m, str) and m.startswith(REWARD_TERM_PREFIX) and m not in REWARD_NOT_PAID]
+
+
+def _terms_panel(ax, curves: pd.DataFrame, terms: Sequence[str]) -> None:
+    """One line per reward term (colour) and condition (dash), each the mean over seeds."""
+    conds: list[str] = []
+    for i, m in enumerate(terms):
+        color = _TERM_COLORS[i % len(_TERM_COLORS)]
+        for cond, b in seed_bands(curves, m).items():
+            if cond not in conds:
+                conds.append(cond)
+            j = conds.index(cond)
+            ax.plot(b["step"], b["mean"], color=color, linestyle=_STYLES[j % len(_STYLES)],
+                    linewidth=max(0.8, 1.8 - 0.4 * j))
+    handles = [Line2D([], [], color=_TERM_COLORS[i % len(_TERM_COLORS)], label=m[len(REWARD_TERM_PREFIX):])
+               for i, m in enumerate(terms)]
+    if len(conds) > 1:
+        handles += [Line2D([], [], color="#4d4d4d", linestyle=_STYLES[j % len(_STYLES)], label=c)
+                    for j, c in enumerate(conds)]
+    ax.axhline(0.0, color="#999999", linewidth=0.6)
+    ax.legend(handles=handles, fontsize=6, ncol=2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("per-step reward (mean over seeds)")
+    ax.set_title("reward terms (what the policy is paid for)")
+    ax.grid(alpha=0.3)
 
 
 def fig_training_curves(curves: pd.DataFrame, *, title: str = "Training curves (mean ± sd over seeds)",
-                        metrics: Sequence[str] | None = None) -> Figure:
-    """One panel per training metric, a line per condition with a mean ± sd band over seeds."""
+                        metrics: Sequence[str] | None = None, reward_terms: bool = True) -> Figure:
+    """One panel per training metric, a line per condition with a mean ± sd band over seeds; and, when
+    ``curves`` holds ``train/reward/<term>`` metrics (``reward_terms``), a last panel of the per-step
+    mean of each reward term (MimicReward's terms, the action penalty negative, and the SDO bonus)."""
     _require(curves, ["step", "metric", "value", "seed", "condition"], "training curves")
     have = list(dict.fromkeys(curves["metric"]))
+    terms = reward_term_metrics(curves) if reward_terms else []
     if metrics is None:
-        metrics = [m for m in CURVE_METRICS if m in have] or have[:4]
+        plain = [m for m in have if not str(m).startswith(REWARD_TERM_PREFIX)]
+        metrics = [m for m in CURVE_METRICS if m in have] or plain[:4]
     metrics = [m for m in metrics if m in have]
-    if not metrics:
+    if not metrics and not terms:
         raise ValueError(f"training curves: none of the metrics present; have {have}")
-    ncols = len(metrics)
+    ncols = len(metrics) + bool(terms)
     fig, axes = _new_figure(4.2 * ncols, 3.8, ncols=ncols)
     for ax, m in zip(axes, metrics):
         _band(ax, seed_bands(curves, m))
@@ -365,6 +410,8 @@ def fig_training_curves(curves: pd.DataFrame, *, title: str = "Training curves (
         ax.set_title(m)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+    if terms:
+        _terms_panel(axes[-1], curves, terms)
     fig.suptitle(title)
     return fig
 

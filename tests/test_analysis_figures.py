@@ -92,6 +92,42 @@ def test_training_curves_bands(st, tmp_path):
     assert bands["sdo"].set_index("step").loc[500, "sd"] == pytest.approx(g["value"].std(ddof=1))
 
 
+def _with_reward_terms(curves):
+    """``curves`` plus train/reward/* rows (the mimic terms, the bonus, c and a) as a new store has them."""
+    rows = []
+    keys = curves[curves.metric == "train/mimic_return"][["run_key", "stage", "condition", "seed", "step"]]
+    for i, t in enumerate(("qpos", "qvel", "rpos", "rquat", "rvel_ang", "rvel_lin", "action_penalty",
+                           "sdo_bonus", "c", "a")):
+        v = -0.001 * keys["step"] / 1000 if t == "action_penalty" else 0.05 * (i + 1) * (1 - np.exp(-keys["step"] / 300))
+        rows.append(keys.assign(metric=f"train/reward/{t}", value=v.astype(float)))
+    return pd.concat([curves, *rows], ignore_index=True)
+
+
+def test_training_curves_reward_terms_panel(st, tmp_path):
+    """With train/reward/* metrics the figure gains a panel of the paid terms (not c, a); without them
+    (an older store) it is drawn as before."""
+    curves = st.curves[st.curves["stage"] == "formal"]
+    old = F.fig_training_curves(curves)
+    assert F.reward_term_metrics(curves) == []
+    assert not any("reward terms" in ax.get_title() for ax in old.axes)
+    full = _with_reward_terms(curves)
+    terms = F.reward_term_metrics(full)
+    assert terms == [f"train/reward/{t}" for t in ("qpos", "qvel", "rpos", "rquat", "rvel_ang", "rvel_lin",
+                                                   "action_penalty", "sdo_bonus")]
+    fig = F.fig_training_curves(full)
+    axes = _check(fig, tmp_path, "curves_terms", len(old.axes) + 1)
+    assert len(axes) == len(old.axes) + 1
+    ax = axes[-1]
+    assert "reward terms" in ax.get_title()
+    n_cond = curves["condition"].nunique()
+    assert len([ln for ln in ax.lines if len(ln.get_xdata()) > 2]) == len(terms) * n_cond  # a line per term and condition
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {"qpos", "action_penalty", "sdo_bonus", "baseline", "sdo"} <= set(labels) and "c" not in labels
+    assert [a.get_title() for a in axes[:-1]] == [a.get_title() for a in old.axes]  # the other panels unchanged
+    # the panel can be left out
+    assert len(F.fig_training_curves(full, reward_terms=False).axes) == len(old.axes)
+
+
 def test_seed_bands_interpolate_misaligned_steps():
     c = pd.DataFrame(dict(condition="a", metric="m", seed=[0, 0, 1, 1], step=[0, 10, 0, 20], value=[0.0, 10, 0, 10]))
     b = F.seed_bands(c, "m")["a"].set_index("step")

@@ -11,9 +11,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from control_fixtures import SITES, TINY_XML, tiny_layout, tiny_model, tiny_qpos, tiny_xml  # noqa: E402
 
 from sdo.config import EnvConfig, MimicConfig  # noqa: E402
-from sdo.control.env import ImitationEnv, SDOParams, kinematic_reference  # noqa: E402
+from sdo.control.env import REWARD_TERM_KEYS, ImitationEnv, SDOParams, kinematic_reference  # noqa: E402
 from sdo.prior.types import Prior  # noqa: E402
-from sdo.control.mimic import max_mimic_reward, mimic_reward  # noqa: E402
+from sdo.control.mimic import (MIMIC_TERMS, max_mimic_reward, mimic_distances, mimic_reward,  # noqa: E402
+                              mimic_terms)
 
 N_ENVS = 6
 
@@ -67,9 +68,56 @@ def test_mimic_reward_of_replayed_reference_is_maximal(env):
         r2, _ = mimic_reward(env.cfg.mimic, env.sim_state(refresh(d2)), ref, env.pos_idx, env.quat_idx, jnp.zeros(4))
         assert float(r2) < float(r) - 1e-3
         r3, t3 = mimic_reward(env.cfg.mimic, sim, ref, env.pos_idx, env.quat_idx, jnp.full(4, 2.0))
-        np.testing.assert_allclose(float(t3["action_penalty"]), 0.01 * 4.0, rtol=1e-6)
+        np.testing.assert_allclose(float(t3["action_penalty"]), -0.01 * 4.0, rtol=1e-6)  # a negative term
         np.testing.assert_allclose(float(r3), float(r) - 0.04, atol=1e-5)
     assert best == pytest.approx(1.6)
+
+
+def test_mimic_terms_are_the_weighted_distances_and_sum_to_the_reward(env):
+    """Each named term is w_k exp(-k_k d_k) with the config's weights and scales (the penalty its
+    negative), and the terms sum to MimicReward wherever it is not clipped."""
+    p = env.params
+    cfg = MimicConfig(sites=list(env.cfg.mimic.sites), w_qpos=0.7, w_qvel=0.05, w_rpos=0.2, w_rquat=0.3, w_rvel=0.15,
+                      k_qpos=3.0, k_qvel=0.2, k_rpos=50.0, k_rquat=4.0, k_rvel=0.3, action_penalty=0.02)
+    action = jnp.array([1.5, -0.2, -3.0, 0.9])
+    sim = env._ref_state(p, 0, 40)
+    sim = sim._replace(qpos=sim.qpos.at[8].add(0.3), qvel=sim.qvel.at[7].add(0.5))
+    ref = env._ref_state(p, 0, 41)
+    r, terms = mimic_reward(cfg, sim, ref, env.pos_idx, env.quat_idx, action)
+    assert tuple(terms) == MIMIC_TERMS
+    d = mimic_distances(sim, ref, env.pos_idx, env.quat_idx)
+    w = dict(qpos=(0.7, 3.0), qvel=(0.05, 0.2), rpos=(0.2, 50.0), rquat=(0.3, 4.0), rvel_ang=(0.15, 0.3),
+             rvel_lin=(0.15, 0.3))
+    for k, (wk, kk) in w.items():
+        np.testing.assert_allclose(float(terms[k]), wk * np.exp(-kk * float(d[k])), rtol=1e-5, err_msg=k)
+        assert 0.0 < float(terms[k]) <= wk
+    np.testing.assert_allclose(float(terms["action_penalty"]), -0.02 * (0.5 + 2.0), rtol=1e-6)
+    assert float(r) > 0.0
+    np.testing.assert_allclose(sum(float(v) for v in terms.values()), float(r), rtol=1e-6)
+    assert mimic_terms(cfg, d, 0.0)["action_penalty"] == 0.0
+
+
+def test_step_metrics_carry_the_reward_terms(env, fns):
+    """The env's step puts each term in its metrics (reward_<term>); they sum to ``mimic``."""
+    reset, step = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(4), N_ENVS), env.params)
+    assert set(REWARD_TERM_KEYS) <= set(s.metrics)
+    a = jnp.asarray(np.random.default_rng(0).uniform(-1.6, 1.6, (N_ENVS, 4)), jnp.float32)
+    for _ in range(3):
+        s = step(s, a, SDOParams.baseline(), env.params)
+        mimic = np.asarray(s.metrics["mimic"])
+        terms = np.stack([np.asarray(s.metrics[k]) for k in REWARD_TERM_KEYS])
+        assert terms.dtype == np.float32 and terms.shape == (len(MIMIC_TERMS), N_ENVS)
+        on = mimic > 0
+        assert on.sum() >= N_ENVS // 2
+        np.testing.assert_allclose(terms.sum(axis=0)[on], mimic[on], rtol=1e-5)
+        pen = 0.01 * np.sum(np.maximum(np.abs(np.asarray(a)) - 1.0, 0.0), axis=1)
+        np.testing.assert_allclose(np.asarray(s.metrics["reward_action_penalty"]), -pen, rtol=1e-5)
+        w = env.cfg.mimic
+        for k, wk in (("qpos", w.w_qpos), ("qvel", w.w_qvel), ("rpos", w.w_rpos), ("rquat", w.w_rquat),
+                      ("rvel_ang", w.w_rvel), ("rvel_lin", w.w_rvel)):
+            v = np.asarray(s.metrics[f"reward_{k}"])
+            assert np.all((v >= 0) & (v <= wk + 1e-6)), k
 
 
 def test_mimic_nan_and_clip(env):
@@ -114,6 +162,7 @@ def test_nan_physics_is_flagged_and_reset(env, fns):
     assert float(s2.reward[0]) == 0.0 and float(s2.metrics["terminated"][0]) == 1.0
     assert np.all(np.isfinite(np.asarray(s2.data.qpos))) and np.all(np.isfinite(np.asarray(s2.obs)))
     assert np.all(np.asarray(s2.metrics["nan"][1:]) == 0.0)
+    assert all(float(s2.metrics[k][0]) == 0.0 for k in REWARD_TERM_KEYS)  # a NaN step's terms are 0, like its reward
 
 
 def test_sdo_bonus_in_step_and_beta_zero(env, fns):

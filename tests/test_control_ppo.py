@@ -103,6 +103,26 @@ def test_ungated_equals_sdo_with_unit_gain(setup, sdo_run, baseline_run):
     assert not _equal(_run(sdo_run.runner.params, 0), _run(baseline_run.runner.params, 0))  # beta > 0 acts
 
 
+def test_reward_term_metrics(sdo_run, baseline_run):
+    """Every update logs train/reward/<term> for each MimicReward term and the SDO bonus, c, a; the
+    mimic terms' per-step means sum to the mean MimicReward (it is clipped at 0 only on hopeless steps)."""
+    from sdo.control.mimic import MIMIC_TERMS
+
+    names = [*MIMIC_TERMS, "sdo_bonus", "c", "a"]
+    for res in (sdo_run, baseline_run):
+        for rows in res.metrics:
+            for row in rows:
+                assert {f"train/reward/{t}" for t in names} <= set(row)
+                total = sum(row[f"train/reward/{t}"] for t in MIMIC_TERMS)
+                assert total <= row["train/mimic_reward"] + 1e-5
+                np.testing.assert_allclose(total, row["train/mimic_reward"], rtol=1e-3)
+                for t in ("sdo_bonus", "c", "a"):
+                    assert row[f"train/reward/{t}"] == row[f"train/{t}"]
+                assert row["train/reward/action_penalty"] <= 0.0
+    assert sdo_run.metrics[0][-1]["train/reward/sdo_bonus"] > 0.0
+    assert baseline_run.metrics[0][-1]["train/reward/sdo_bonus"] == 0.0
+
+
 def test_vmapped_runs_equal_single_runs(setup, sdo_run):
     """A run trained alone equals the same run inside a vmapped group to float rounding (not bit for
     bit: XLA batches the group's arithmetic differently, about 1e-6 in the weights after 5 updates).

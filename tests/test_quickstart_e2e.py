@@ -228,6 +228,9 @@ def test_uninterrupted_run(reference):
     r0 = next(r for r in plan.runs if r.stage == "formal")
     m = children[r0.key].data.metrics
     assert math.isfinite(m["result.eval_return"]) and "train/mimic_return" in m
+    # and what it was paid for, per term (sdo.control.ppo: train/reward/<term>)
+    assert {f"train/reward/{t}" for t in ("qpos", "qvel", "rpos", "rquat", "rvel_ang", "rvel_lin", "action_penalty",
+                                          "sdo_bonus", "c", "a")} <= set(m)
 
     rep = d / "reports" / STUDY
     runs = pd.read_csv(rep / "runs.csv")

@@ -32,6 +32,9 @@ Design (paper Sec. 3.2, LocoMuJoCo 1.0 conventions; see stack-facts.md):
 - Reward (Eq. 6): ``r = r_mimic + r_SDO`` with the SDO bonus of Eq. 20 computed against the prior
   entry at the reference frame the step lands on; ``c`` from Eq. 14 (``ungated`` -> c = 1, Eq. 22).
   With ``beta == 0`` the reward is *selected* as ``r_mimic`` (bit-identical to the baseline).
+- Metrics (``METRIC_KEYS``): ``mimic``, ``sdo_bonus``, ``c``, ``a`` and each MimicReward term's
+  contribution ``reward_<term>`` (``sdo.control.mimic.MIMIC_TERMS``; the action penalty negative), which
+  sum to ``mimic`` wherever it is not clipped at 0; PPO logs their per-step means as ``train/reward/*``.
 """
 from __future__ import annotations
 
@@ -47,13 +50,15 @@ from mujoco import mjx
 from sdo import reward as sdo_reward
 from sdo.config import EnvConfig, SDOConfig
 from sdo.control import physics
-from sdo.control.mimic import MimicState, mimic_reward, site_velocity
+from sdo.control.mimic import MIMIC_TERMS, MimicState, mimic_reward, site_velocity
 
 __all__ = [
     "SDOParams",
     "ReferenceArrays",
     "EnvParams",
     "State",
+    "METRIC_KEYS",
+    "REWARD_TERM_KEYS",
     "ImitationEnv",
     "kinematic_reference",
     "reference_from_trajectory",
@@ -124,10 +129,15 @@ class State:
     info: dict  # traj, t (reference frame), step, rng, running episode sums
 
 
+# the env's per-step metrics: ``reward_<term>`` is each MimicReward term's contribution (``MIMIC_TERMS``,
+# sdo.control.mimic; 0 on a non-finite step, like ``mimic``), summing to ``mimic`` where it is not clipped.
+# PPO keeps every key of REWARD_TERM_KEYS in its rollout and logs its mean as ``train/reward/<term>``
+# (a new term outside MimicReward: its ``reward_<name>`` metric from ``step`` and its key here)
+REWARD_TERM_KEYS = tuple(f"reward_{t}" for t in MIMIC_TERMS)
 METRIC_KEYS = (
     "mimic", "sdo_bonus", "c", "a", "nan", "terminated", "truncated",
     "ep_mimic_return", "ep_sdo_return", "ep_length", "overflow",
-)
+) + REWARD_TERM_KEYS
 
 # worlds a Warp env's contact buffers are sized for when the caller does not say (sdo/control/physics.py)
 DEFAULT_WARP_WORLDS = 65_536
@@ -428,8 +438,9 @@ class ImitationEnv:
 
         sim = self.sim_state(data)
         ref = self._ref_state(p, traj, t1)
-        r_mimic, _ = mimic_reward(cfg.mimic, sim, ref, self.pos_idx, self.quat_idx, action)
+        r_mimic, terms = mimic_reward(cfg.mimic, sim, ref, self.pos_idx, self.quat_idx, action)
         r_mimic = jnp.where(finite, r_mimic, 0.0)
+        terms = {f"reward_{k}": jnp.where(finite, v, 0.0).astype(jnp.float32) for k, v in terms.items()}
 
         bonus, c, agree = self.sdo_terms(p, qpos, qvel, traj, t1, finite, sdo)
         reward = jnp.where(sdo.beta > 0, sdo_reward.total_reward(r_mimic, bonus), r_mimic)  # Eq. 6; beta = 0 -> exactly r_mimic
@@ -451,7 +462,7 @@ class ImitationEnv:
             mimic=r_mimic, sdo_bonus=bonus, c=c.astype(f), a=agree.astype(f), nan=(~finite).astype(f),
             terminated=terminated.astype(f), truncated=(truncated & ~terminated).astype(f),
             ep_mimic_return=ep_mimic, ep_sdo_return=ep_sdo, ep_length=ep_len.astype(f),
-            overflow=overflow.astype(f),
+            overflow=overflow.astype(f), **terms,
         )
         rng, k_reset = jax.random.split(info["rng"])
         cont_info = dict(traj=traj, t=t1, step=step1, rng=rng, ep_mimic=ep_mimic, ep_sdo=ep_sdo,

@@ -17,6 +17,11 @@
 
 The main site itself is excluded from the relative terms (it is identically zero there).
 
+Named terms: :func:`mimic_distances` gives each ``dist_k``, :func:`mimic_terms` each contribution
+``w_k exp(-k_k dist_k)`` and ``action_penalty = -penalty``, keyed by :data:`MIMIC_TERMS`;
+:func:`mimic_reward` returns them beside ``r`` (their sum before the clip), and the env logs each one
+(``reward_<term>`` in its metrics, ``train/reward/<term>`` in PPO's).
+
 Out-of-bounds action penalty (our exact form): ``action_penalty * sum_i max(|a_i| - 1, 0)`` on the raw
 policy action (the env clips the action to [-1, 1] before applying it).
 
@@ -34,7 +39,8 @@ import jax.numpy as jnp
 from sdo.config import MimicConfig
 from sdo.reward import quat_angle
 
-__all__ = ["MimicState", "mimic_reward", "max_mimic_reward", "site_velocity", "rotation_angle"]
+__all__ = ["MIMIC_TERMS", "MimicState", "mimic_reward", "mimic_distances", "mimic_terms", "action_penalty",
+           "max_mimic_reward", "site_velocity", "rotation_angle"]
 
 
 class MimicState(NamedTuple):
@@ -81,12 +87,14 @@ def _relative(state: MimicState):
     return rel_pos, rel_rot, rel_ang, rel_lin
 
 
-def mimic_reward(cfg: MimicConfig, sim: MimicState, ref: MimicState, pos_idx, quat_idx, action):
-    """MimicReward of one simulated state against its reference frame (see module docstring).
+# the named terms of MimicReward, in the order they are summed; ``mimic_terms`` returns them and the env's
+# metrics carry each as ``reward_<term>`` (PPO logs them as ``train/reward/<term>``)
+MIMIC_TERMS = ("qpos", "qvel", "rpos", "rquat", "rvel_ang", "rvel_lin", "action_penalty")
 
-    ``pos_idx``: non-quaternion qpos indices; ``quat_idx``: (blocks, 4) quaternion qpos indices (static
-    numpy arrays). Returns ``(r, terms)`` where ``terms`` holds each distance and the penalty.
-    """
+
+def mimic_distances(sim: MimicState, ref: MimicState, pos_idx, quat_idx) -> dict:
+    """The distance of each term between a simulated state and its reference frame (module docstring):
+    ``{"qpos", "qvel", "rpos", "rquat", "rvel_ang", "rvel_lin"}``."""
     e_q = sim.qpos[pos_idx] - ref.qpos[pos_idx]
     d_qpos = jnp.mean(e_q**2)
     if len(quat_idx):
@@ -99,19 +107,41 @@ def mimic_reward(cfg: MimicConfig, sim: MimicState, ref: MimicState, pos_idx, qu
     d_rquat = jnp.mean(rotation_angle(err) ** 2)
     d_rvel_ang = jnp.mean((s_ang - r_ang) ** 2)
     d_rvel_lin = jnp.mean((s_lin - r_lin) ** 2)
-    penalty = cfg.action_penalty * jnp.sum(jnp.maximum(jnp.abs(action) - 1.0, 0.0))
-    r = (
-        cfg.w_qpos * jnp.exp(-cfg.k_qpos * d_qpos)
-        + cfg.w_qvel * jnp.exp(-cfg.k_qvel * d_qvel)
-        + cfg.w_rpos * jnp.exp(-cfg.k_rpos * d_rpos)
-        + cfg.w_rquat * jnp.exp(-cfg.k_rquat * d_rquat)
-        + cfg.w_rvel * jnp.exp(-cfg.k_rvel * d_rvel_ang)
-        + cfg.w_rvel * jnp.exp(-cfg.k_rvel * d_rvel_lin)
-        - penalty
+    return dict(qpos=d_qpos, qvel=d_qvel, rpos=d_rpos, rquat=d_rquat, rvel_ang=d_rvel_ang, rvel_lin=d_rvel_lin)
+
+
+def action_penalty(cfg: MimicConfig, action):
+    """The out-of-bounds action penalty, ``action_penalty * sum_i max(|a_i| - 1, 0)`` (>= 0, subtracted)."""
+    return cfg.action_penalty * jnp.sum(jnp.maximum(jnp.abs(action) - 1.0, 0.0))
+
+
+def mimic_terms(cfg: MimicConfig, d: dict, penalty) -> dict:
+    """Each term's contribution to the reward, keyed by :data:`MIMIC_TERMS`: ``w_k exp(-k_k d_k)`` for
+    the distances ``d`` (:func:`mimic_distances`) and ``-penalty`` (:func:`action_penalty`). Their sum
+    is MimicReward before the clip at 0."""
+    return dict(
+        qpos=cfg.w_qpos * jnp.exp(-cfg.k_qpos * d["qpos"]),
+        qvel=cfg.w_qvel * jnp.exp(-cfg.k_qvel * d["qvel"]),
+        rpos=cfg.w_rpos * jnp.exp(-cfg.k_rpos * d["rpos"]),
+        rquat=cfg.w_rquat * jnp.exp(-cfg.k_rquat * d["rquat"]),
+        rvel_ang=cfg.w_rvel * jnp.exp(-cfg.k_rvel * d["rvel_ang"]),
+        rvel_lin=cfg.w_rvel * jnp.exp(-cfg.k_rvel * d["rvel_lin"]),
+        action_penalty=-penalty,
     )
+
+
+def mimic_reward(cfg: MimicConfig, sim: MimicState, ref: MimicState, pos_idx, quat_idx, action):
+    """MimicReward of one simulated state against its reference frame (see module docstring).
+
+    ``pos_idx``: non-quaternion qpos indices; ``quat_idx``: (blocks, 4) quaternion qpos indices (static
+    numpy arrays). Returns ``(r, terms)``: ``terms`` (:func:`mimic_terms`) holds each term's contribution,
+    keyed by :data:`MIMIC_TERMS` (the penalty as its negative); ``r`` is their sum clipped at 0 (NaN -> 0).
+    """
+    d = mimic_distances(sim, ref, pos_idx, quat_idx)
+    penalty = action_penalty(cfg, action)
+    t = mimic_terms(cfg, d, penalty)
+    # summed in this order and the penalty subtracted (not its negative added): the reward's arithmetic
+    # is the same as before the terms were named
+    r = t["qpos"] + t["qvel"] + t["rpos"] + t["rquat"] + t["rvel_ang"] + t["rvel_lin"] - penalty
     r = jnp.where(jnp.isfinite(r), jnp.maximum(r, 0.0), 0.0)
-    terms = dict(
-        d_qpos=d_qpos, d_qvel=d_qvel, d_rpos=d_rpos, d_rquat=d_rquat,
-        d_rvel_ang=d_rvel_ang, d_rvel_lin=d_rvel_lin, action_penalty=penalty,
-    )
-    return r, terms
+    return r, t

@@ -19,8 +19,11 @@ normalisation. Episode ends (termination or truncation) are not bootstrapped.
 
 Metrics per update (``train/*``): ``mimic_return`` / ``sdo_return`` / ``episode_length`` are the means
 over the episodes that *ended* during that update's rollout (NaN when none ended; ``episodes`` counts
-them); ``mimic_reward`` / ``sdo_bonus`` are per-step means; ``nan_count`` counts env steps whose physics
-went non-finite; losses are means over all minibatches. ``train/sps`` is added by :func:`train_many`.
+them); ``mimic_reward`` / ``sdo_bonus`` are per-step means; ``train/reward/<term>`` are per-step means of
+each MimicReward term's contribution (``qpos``, ``qvel``, ``rpos``, ``rquat``, ``rvel_ang``, ``rvel_lin``,
+``action_penalty`` (negative): ``sdo.control.mimic.MIMIC_TERMS``) and of ``sdo_bonus``, ``c``, ``a``;
+``nan_count`` counts env steps whose physics went non-finite; losses are means over all minibatches.
+``train/sps`` is added by :func:`train_many`.
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ import optax
 from flax import serialization
 
 from sdo.config import PPOConfig
-from sdo.control.env import EnvParams, ImitationEnv, SDOParams
+from sdo.control.env import REWARD_TERM_KEYS, EnvParams, ImitationEnv, SDOParams
 
 __all__ = [
     "RunningStats", "RunnerState", "make_train", "train_many", "TrainResult", "serialize_runner",
@@ -126,7 +129,11 @@ class _Transition(NamedTuple):
 
 
 _EP_KEYS = ("ep_mimic_return", "ep_sdo_return", "ep_length")
-_STEP_KEYS = ("mimic", "sdo_bonus", "c", "a", "nan", "overflow")
+_STEP_KEYS = ("mimic", "sdo_bonus", "c", "a", "nan", "overflow") + REWARD_TERM_KEYS
+# ``train/reward/<term>``: per-step means of what the reward is made of (each MimicReward term, the SDO
+# bonus) and of the bonus's gate ``c`` and agreement ``a``
+_REWARD_METRICS = tuple((k[len("reward_"):], k) for k in REWARD_TERM_KEYS) + (
+    ("sdo_bonus", "sdo_bonus"), ("c", "c"), ("a", "a"))
 
 
 @dataclass
@@ -287,6 +294,7 @@ class Trainer:
             "train/loss": losses[0], "train/policy_loss": losses[1], "train/value_loss": losses[2],
             "train/approx_kl": losses[3], "train/clip_frac": losses[4],
         }
+        metrics.update({f"train/reward/{name}": jnp.mean(traj.info[k]) for name, k in _REWARD_METRICS})
         new = RunnerState(params, opt_state, obs_stats, ret_stats, ret_acc, env_state, rng, runner.update + 1)
         return new, metrics
 
