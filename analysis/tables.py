@@ -3,12 +3,13 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import pandas as pd
+
+from sdo.io import FILE_MODE, atomic_write
 
 __all__ = [
     "table3_roles",
@@ -28,32 +29,9 @@ ROLE_TEXT = {
 }
 
 
-def _file_mode() -> int:
-    """What ``open(path, "w")`` would give a new file under this process's umask (mkstemp's temp
-    files are 0600, which would leave a report unreadable to anyone else)."""
-    m = os.umask(0)
-    os.umask(m)
-    return 0o666 & ~m
-
-
-FILE_MODE = _file_mode()
-
-
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write text to ``path`` via a temp file in the same directory and os.replace (normal mode)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write text to ``path`` atomically, readable as a plain ``open()`` would leave it (``sdo.io``)."""
+    return atomic_write(path, text, mode=FILE_MODE)
 
 
 def _cell(v: Any) -> str:

@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from sdo.io import FILE_MODE, atomic_write
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -39,7 +41,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from sdo.config import PredictorConfig, PredictorTrainConfig
-    from sdo.model.train import PredictorBundle, _step_fns, init_params, param_count, predict_chunked
+    from sdo.model.train import PredictorBundle, init_params, param_count, predict_chunked, step_fns
 
     platform_ = jax.devices()[0].platform
     if a.device == "gpu" and platform_ != "gpu":
@@ -57,7 +59,7 @@ def main(argv=None) -> int:
     H, Y = X[:, : cfg.n_hist], X[:, cfg.n_hist :]
 
     params = init_params(cfg, D, 0)
-    opt, opt2, step1, step2, _, _ = _step_fns(cfg, tc, D)
+    opt, opt2, step1, step2, _, _ = step_fns(cfg, tc, D)
     res = {"device": a.device, "jax_device": str(jax.devices()[0]), "jax": jax.__version__,
            "python": platform.python_version(), "state_dim": D, "batch": batch, "timed_steps": steps,
            "param_count": counts, "config": cfg.model_dump()}
@@ -99,9 +101,7 @@ def main(argv=None) -> int:
 
     out = Path(a.out or f"reports/bench/predictor_{a.device}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(res, indent=1) + "\n")
-    os.replace(tmp, out)
+    atomic_write(out, json.dumps(res, indent=1) + "\n", mode=FILE_MODE)
     print(f"wrote {out}")
     return 0
 

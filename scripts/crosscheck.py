@@ -22,10 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from sdo.io import atomic_write  # noqa: E402
 
 RESULT_KEYS = ("eval_return", "eval_episode_length", "eval_episodes", "zero_action_return",
                "zero_action_episode_length")
@@ -148,10 +151,7 @@ def main(argv=None) -> dict:
         print(f"{u['condition']:9s} seed {u['seed']}: settings differ ({', '.join(u['differing_fields'])})")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=args.out.parent, prefix=args.out.name, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(out, f, indent=1)
-        os.replace(tmp, args.out)
+        atomic_write(args.out, json.dumps(out, indent=1))
     return out
 
 

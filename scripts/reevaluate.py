@@ -19,14 +19,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from sdo.io import atomic_write  # noqa: E402
 
 
 def _fail(msg: str) -> None:
@@ -176,10 +176,7 @@ def main(argv=None) -> dict:
                jax=jax.__version__, wall_s=time.perf_counter() - t0, runs=rows, paired=paired,
                measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=args.out.parent, suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(out, f, indent=2)
-    os.replace(tmp, args.out)
+    atomic_write(args.out, json.dumps(out, indent=2))
     print(f"wrote {args.out}")
     return out
 

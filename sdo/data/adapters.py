@@ -14,8 +14,6 @@
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -26,6 +24,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from sdo.data.dataset import DatasetError, Layout, Trajectory
 from sdo.data.kinematics import (Poses, finite_diff_qvel, poses_to_trajectory, quat_continuous, rot_to_wxyz,
                                  site_velocities, wxyz_to_rot)
+from sdo.io import atomic_write
 
 LOCO_KEYS = ("qpos", "qvel", "xpos", "xquat", "cvel", "subtree_com", "site_xpos", "site_xmat", "split_points")
 BM_KEYS = ("fps", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w")
@@ -41,19 +40,6 @@ def _load_npz(path: Path) -> dict[str, np.ndarray]:
             return {k: z[k] for k in z.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise AdapterError(f"{path}: cannot read .npz ({exc})") from exc
-
-
-def _atomic_savez(path: Path, arrays: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 # -------------------------------------------------------------------------------------- LocoMuJoCo
@@ -89,7 +75,7 @@ def write_locomujoco(path: str | Path, trajs: list[Trajectory], model, layout: L
         "sdo_names": np.array([t.name for t in trajs]), "sdo_collections": np.array([t.collection for t in trajs]),
         "sdo_loop": np.array([t.loop for t in trajs]), "sdo_source_fps": np.array([t.source_fps for t in trajs]),
     }
-    _atomic_savez(Path(path), arrays)
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
 def read_locomujoco(path: str | Path, layout: Layout, collection: str = "external",

@@ -21,9 +21,10 @@ from sdo.config import DatasetConfig
 from sdo.data.build import build_dataset, default_dataset_config
 from sdo.data.checks import check_dataset, summary, table_csv, table_markdown
 from sdo.data.clips import load_collection_clips
-from sdo.data.dataset import DatasetError, MotionDataset, _atomic_write_text
+from sdo.data.dataset import DatasetError, MotionDataset
 from sdo.data.humanoid import build_humanoid_xml, layout_from_model, load_model
 from sdo.data.reference import build_reference
+from sdo.io import atomic_write
 
 
 class CLIError(Exception):
@@ -112,9 +113,9 @@ def cmd_check(args) -> int:
     rows = check_dataset(_dataset(args))
     if args.output:
         out = Path(args.output)
-        _atomic_write_text(out, table_csv(rows))
-        _atomic_write_text(out.with_suffix(".md"), "# sdo-data check\n\n" + table_markdown(rows)
-                           + "\n```json\n" + json.dumps(summary(rows), indent=2) + "\n```\n")
+        atomic_write(out, table_csv(rows))
+        atomic_write(out.with_suffix(".md"), "# sdo-data check\n\n" + table_markdown(rows)
+                     + "\n```json\n" + json.dumps(summary(rows), indent=2) + "\n```\n")
     if args.json:
         print(json.dumps({"rows": rows, "summary": summary(rows)}, indent=2, default=str))
     else:

@@ -11,14 +11,13 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from sdo.io import atomic_write
 from sdo.study import ROLES
 
 FORMAT = "sdo-motion-dataset/1"
@@ -194,7 +193,7 @@ class MotionDataset:
 
     # ------------------------------------------------------------------------------------ files
     def save(self, path: str | Path) -> str:
-        """Write one ``.npz`` atomically (temp file + ``os.replace``); returns the content hash."""
+        """Write one ``.npz`` atomically (``sdo.io.atomic_write``); returns the content hash."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         hashes = self._array_hashes()
@@ -203,17 +202,7 @@ class MotionDataset:
         meta["sha256"] = self.sha256()
         arrays = {f"t/{n}/{k}": a for n, tr in self.trajectories.items() for k, a in tr.arrays().items()}
         arrays["__meta__"] = np.frombuffer(json.dumps(meta, sort_keys=True).encode(), dtype=np.uint8)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays), durable=True)
         return meta["sha256"]
 
     @classmethod
@@ -274,15 +263,3 @@ class MotionDataset:
         return ds
 
 
-def _atomic_write_text(path: str | Path, text: str) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

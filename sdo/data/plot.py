@@ -1,14 +1,13 @@
 """Film strips and joint-angle curves of a trajectory (matplotlib, Agg; no mujoco needed)."""
 from __future__ import annotations
 
-import os
-import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
 from sdo.data.dataset import Layout, Trajectory
+from sdo.io import atomic_write
 
 CURVES = ("right_hip_y", "right_knee", "right_ankle_y", "left_hip_y", "left_knee", "chest_y",
           "right_shoulder_y", "right_elbow")
@@ -96,14 +95,8 @@ def plot_trajectory(tr: Trajectory, layout: Layout, model_xml: str, path: str | 
     ax2.grid(alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=90)
-        os.replace(tmp, path)
+        atomic_write(path, lambda fh: fig.savefig(fh, dpi=90, format="png"), suffix=".png")
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

@@ -35,12 +35,13 @@ import json
 import os
 import re
 import socket
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from sdo.io import atomic_write, fsync_dir
 
 STATUS_FILE = "status.json"
 RESULTS_FILE = "results.json"
@@ -58,37 +59,10 @@ class StoreError(Exception):
 
 
 # ------------------------------------------------------------------------------- atomic writes
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one, never a mix."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(path.parent)
+    """Write ``data`` to ``path`` so that readers see the old file or the new one, never a mix (and
+    fsync'd: a run's files survive a power cut)."""
+    atomic_write(path, data, durable=True)
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
@@ -191,7 +165,8 @@ class Checkpoints:
         self.dir = Path(directory)
         self.keep = keep
 
-    def _list(self) -> list[tuple[int, Path]]:
+    def files(self) -> list[tuple[int, Path]]:
+        """``[(step, path)]`` of the checkpoint files, oldest first (readable or not)."""
         if not self.dir.is_dir():
             return []
         out = []
@@ -214,11 +189,12 @@ class Checkpoints:
             np.savez(buf, **{"__tree__" if not isinstance(obj, dict) else "__dict__": np.zeros(0)}, **flat)
             path, data = self.dir / f"ckpt-{step:012d}.npz", buf.getvalue()
         atomic_write_bytes(path, data)
-        for _, old in self._list()[: -self.keep]:
+        for _, old in self.files()[: -self.keep]:
             old.unlink(missing_ok=True)
         return path
 
-    def _load(self, path: Path) -> Any:
+    def read(self, path: Path) -> Any:
+        """One checkpoint file's content (raises on a torn or corrupt file)."""
         if path.suffix == ".bin":
             data = path.read_bytes()
             if len(data) >= 40 and data[-40:-32] == _CKPT_MAGIC:
@@ -233,9 +209,9 @@ class Checkpoints:
         return flat["value"] if is_tree else _unflatten(flat)
 
     def latest(self) -> tuple[int, Any] | None:
-        for step, path in reversed(self._list()):
+        for step, path in reversed(self.files()):
             try:
-                return step, self._load(path)
+                return step, self.read(path)
             except Exception:  # noqa: BLE001 - unreadable (torn, bit rot): fall back to the previous one
                 continue
         return None
@@ -244,9 +220,9 @@ class Checkpoints:
         """The newest checkpoint that reads back intact; unreadable newer ones are moved to ``bad/``.
         Returns ``(step or None, ["file: why", ...] for each one set aside)``."""
         set_aside = []
-        for step, path in reversed(self._list()):
+        for step, path in reversed(self.files()):
             try:
-                self._load(path)
+                self.read(path)
                 return step, set_aside
             except Exception as e:  # noqa: BLE001
                 why = str(e).split(": ")[-1] if str(e) else type(e).__name__
@@ -257,7 +233,7 @@ class Checkpoints:
         return None, set_aside
 
     def latest_step(self) -> int | None:
-        lst = self._list()
+        lst = self.files()
         return lst[-1][0] if lst else None
 
 
@@ -501,7 +477,7 @@ class RunDir:
         q.mkdir(parents=True, exist_ok=True)
         dest = q / f"{self.key}.{time.strftime('%Y%m%dT%H%M%S')}.{os.getpid()}"
         os.replace(self.path, dest)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         return dest
 
     def results_hash(self) -> str:

@@ -6,19 +6,19 @@ per array, plus ``__meta__.npy`` holding the JSON metadata as uint8 bytes. The m
 shape and bytes in name order, then the metadata JSON without ``sha256``). The same bytes come out
 for the same content, so "the artifact is unchanged" can be tested on file bytes. A sidecar
 ``<path>.json`` repeats the metadata for people and tools; loading needs only the ``.npz``, but if
-the sidecar exists its sha256 must agree. Writes are atomic (temp file + ``os.replace``).
+the sidecar exists its sha256 must agree. Writes are atomic (``sdo.io.atomic_write``).
 """
 from __future__ import annotations
 
 import hashlib
 import io
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 
 import numpy as np
+
+from sdo.io import atomic_write
 
 _META = "__meta__"
 _DATE = (1980, 1, 1, 0, 0, 0)
@@ -36,21 +36,6 @@ def content_sha256(arrays: dict[str, np.ndarray], meta: dict) -> str:
         h.update(a.tobytes())
     h.update(json.dumps({k: v for k, v in meta.items() if k != "sha256"}, sort_keys=True).encode())
     return h.hexdigest()
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _npy_bytes(a: np.ndarray) -> bytes:
@@ -75,8 +60,8 @@ def write_npz(path, arrays: dict[str, np.ndarray], meta: dict, kind: str, fmt: s
             info = zipfile.ZipInfo(f"{name}.npy", date_time=_DATE)
             info.external_attr = 0o644 << 16
             z.writestr(info, _npy_bytes(members[name]))
-    _atomic_write(path, buf.getvalue())
-    _atomic_write(Path(str(path) + ".json"), (json.dumps(meta, sort_keys=True, indent=1) + "\n").encode())
+    atomic_write(path, buf.getvalue(), durable=True)
+    atomic_write(Path(str(path) + ".json"), (json.dumps(meta, sort_keys=True, indent=1) + "\n").encode(), durable=True)
     return meta["sha256"]
 
 
