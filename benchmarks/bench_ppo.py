@@ -25,24 +25,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from sdo.io import atomic_write
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _atomic_write_json(path: Path, obj: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+def write_json(path: Path, obj: dict) -> None:
+    atomic_write(path, json.dumps(obj, indent=2, sort_keys=True))
 
 
 def synthetic_reference(mj_model, T: int, site_names, rate_hz: float = 100.0):
@@ -294,19 +290,19 @@ def main(argv=None) -> dict:
         versions=dict(jax=jax.__version__, python=platform.python_version()),
         measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
-    _atomic_write_json(args.out, result)  # ours first: a call that ends during the peer keeps it
+    write_json(args.out, result)  # ours first: a call that ends during the peer keeps it
     print(json.dumps({k: result[k] for k in ("backend", "baseline_sps", "sdo_sps", "device", "n_runs")}), flush=True)
     if not args.no_physics:
         phys = measure_physics(ours["env"], args.n_runs * args.num_envs, k=args.physics_k)
         result.update(phys, ppo_share_of_physics=b["sps"] / phys["physics_sps"])
-        _atomic_write_json(args.out, result)
+        write_json(args.out, result)
         print(json.dumps({k: result[k] for k in ("backend", "physics_sps", "ppo_share_of_physics")}), flush=True)
     if args.no_peer:
         peer, reason, peer_info = None, "skipped (--no-peer)", {}
     else:
         peer, reason, peer_info = measure_peer(args)
     result.update(peer_sps=peer, peer_reason=reason, peer=peer_info)
-    _atomic_write_json(args.out, result)
+    write_json(args.out, result)
     print(json.dumps({k: result[k] for k in ("backend", "baseline_sps", "sdo_sps", "physics_sps", "peer_sps",
                                              "device", "n_runs")}, indent=1))
     return result

@@ -71,10 +71,10 @@ def main(argv=None):
     ap.add_argument("dir", type=Path)
     ap.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "ppo_throughput.json")
     args = ap.parse_args(argv)
-    from bench_ppo import _atomic_write_json  # noqa: PLC0415
+    from bench_ppo import write_json  # noqa: PLC0415
 
     out = merge(args.dir)
-    _atomic_write_json(args.out, out)
+    write_json(args.out, out)
     print(json.dumps({k: out[k] for k in ("backend", "baseline_sps", "sdo_sps", "physics_sps", "ppo_share_of_physics",
                                           "jax_baseline_sps", "peer_sps", "goals")}, indent=1))
 

@@ -44,7 +44,7 @@ def main(argv=None) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from bench_ppo import _atomic_write_json, synthetic_prior  # noqa: PLC0415  (the prior is unused: beta = 0)
+    from bench_ppo import synthetic_prior, write_json  # noqa: PLC0415  (the prior is unused: beta = 0)
 
     from sdo.config import EnvConfig
     from sdo.control.env import ImitationEnv, SDOParams, reference_from_trajectory
@@ -132,7 +132,7 @@ def main(argv=None) -> dict:
                measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     suffix = dev.platform if args.backend == "jax" else f"{dev.platform}_{args.backend}"
     path = args.out or ROOT / "reports" / "bench" / f"pd_feasibility_{suffix}.json"
-    _atomic_write_json(path, out)
+    write_json(path, out)
     print(f"wrote {path}")
     return out
 

@@ -100,9 +100,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     res = run(args)
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from bench_ppo import _atomic_write_json  # noqa: PLC0415
+    from bench_ppo import write_json  # noqa: PLC0415
 
-    _atomic_write_json(args.out, res)
+    write_json(args.out, res)
 
 
 if __name__ == "__main__":

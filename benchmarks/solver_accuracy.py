@@ -106,9 +106,9 @@ def main(argv=None):
         out["settings"][name] = row
         print(name, json.dumps(row), flush=True)
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from bench_ppo import _atomic_write_json  # noqa: PLC0415
+    from bench_ppo import write_json  # noqa: PLC0415
 
-    _atomic_write_json(args.out, out)
+    write_json(args.out, out)
 
 
 if __name__ == "__main__":

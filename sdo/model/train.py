@@ -180,7 +180,7 @@ def _optimizer(tc: PredictorTrainConfig, stage: int = 1):
 
 
 @functools.lru_cache(maxsize=8)
-def _step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
+def step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
     coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
     opt, opt2 = _optimizer(tc, 1), _optimizer(tc, 2)
 
@@ -291,7 +291,7 @@ def train_predictor(
         if len(H_refine) == 0 or H_refine.shape[2] != H_train.shape[2]:
             raise ValueError("train_predictor: refiner windows must be non-empty and match the training windows' D")
     D = int(H_train.shape[2])
-    opt, opt2, step1, step2, sse, sse_coarse = _step_fns(model_cfg, tc, D)
+    opt, opt2, step1, step2, sse, sse_coarse = step_fns(model_cfg, tc, D)
     log = log or (lambda step, d: None)
     should_stop = should_stop or (lambda: False)
 
