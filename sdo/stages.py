@@ -326,15 +326,15 @@ def _control_group(ctxs: list[RunContext]) -> list:
     steps = [(c.ckpt.latest_step() or 0) for c in ctxs]
     if len(set(steps)) > 1:
         common = min(steps)
-        ok = all(s == common or common == 0 or any(st == common for st, _ in c.ckpt._list())
+        ok = all(s == common or common == 0 or any(st == common for st, _ in c.ckpt.files())
                  for c, s in zip(ctxs, steps))
         if ok:
             for c, s in zip(ctxs, steps):
                 if s > common:
-                    for st, path in c.ckpt._list():
+                    for st, path in c.ckpt.files():
                         if st > common:
                             path.unlink(missing_ok=True)
-                    c._run.truncate_metrics(common)
+                    c.truncate_metrics(common)
             steps = [(c.ckpt.latest_step() or 0) for c in ctxs]
     if len(set(steps)) > 1:
         out: dict[int, Any] = {}

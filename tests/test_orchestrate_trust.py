@@ -214,15 +214,15 @@ def test_corrupt_newest_checkpoint_resumes_from_previous(tmp_path, calib_ref):
     k = keys_of(d)
     store = RunStore(d / "runs")
     rd = store.run(k["predictor"])
-    wait_for(lambda: len(rd.ckpt._list()) == 2 and rd.ckpt._list()[0][0] >= 2)
+    wait_for(lambda: len(rd.ckpt.files()) == 2 and rd.ckpt.files()[0][0] >= 2)
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=30) == 130
-    newest = rd.ckpt._list()[-1][1]
+    newest = rd.ckpt.files()[-1][1]
     newest.write_bytes(newest.read_bytes()[:40])  # torn
     r = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--no-mlflow", "--only", "predictor")
     assert r.returncode == 0, r.stdout + r.stderr
     st = rd.status()
-    assert st["resumed_from"] == rd.ckpt._list()[0][0] - 0 or st["resumed_from"] is not None
+    assert st["resumed_from"] == rd.ckpt.files()[0][0] - 0 or st["resumed_from"] is not None
     assert st.get("checkpoints_set_aside") and newest.name in st["checkpoints_set_aside"][0]
     steps = [json.loads(line)["step"] for line in rd.metrics_path.read_text().splitlines()]
     assert steps == sorted(set(steps)), steps

@@ -33,36 +33,40 @@ class RunContext:
     cfg: Any  # the same, typed: cfg.ppo is a sdo.config.PPOConfig, ...
     run_dir: Path
     inputs: dict[str, Path | list[Path]]
-    _run: RunDir = field(repr=False, default=None)
-    _stop: Callable[[], bool] = field(repr=False, default=lambda: False)
-    _on_progress: Callable[["RunContext", float, float | None, dict], None] | None = field(repr=False, default=None)
+    rundir: RunDir = field(repr=False, default=None)  # the run's directory in the store
+    stop_check: Callable[[], bool] = field(repr=False, default=lambda: False)  # true once a stop was asked
+    on_progress: Callable[["RunContext", float, float | None, dict], None] | None = field(repr=False, default=None)
     _last_progress_write: float = field(repr=False, default=0.0)
     resumed_from: int | None = None  # checkpoint step at start (None: fresh)
 
     @property
     def ckpt(self) -> Checkpoints:
-        return self._run.ckpt
+        return self.rundir.ckpt
 
     def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
-        self._run.append_metrics(step, metrics)
+        self.rundir.append_metrics(step, metrics)
+
+    def truncate_metrics(self, step: int | None) -> None:
+        """Drop the metrics logged past ``step`` (a run resumed from an earlier checkpoint)."""
+        self.rundir.truncate_metrics(step)
 
     def write_artifact(self, name: str, data: bytes | str | Path, *, log: bool = False) -> Path:
         """Store an artifact atomically (sha256 in artifacts.json); ``log=True`` also sends it to MLflow."""
-        return self._run.write_artifact(name, data, log=log)
+        return self.rundir.write_artifact(name, data, log=log)
 
     def artifact_path(self, name: str) -> Path:
-        return self._run.artifacts_dir / name
+        return self.rundir.artifacts_dir / name
 
     def progress(self, done: float, total: float | None = None, **info) -> None:
         t = time.monotonic()
         if t - self._last_progress_write > 0.5 or (total is not None and done >= total):
             self._last_progress_write = t
-            self._run.write_progress(done, total, info)
-        if self._on_progress is not None:
-            self._on_progress(self, done, total, info)
+            self.rundir.write_progress(done, total, info)
+        if self.on_progress is not None:
+            self.on_progress(self, done, total, info)
 
     def should_stop(self) -> bool:
-        return bool(self._stop())
+        return bool(self.stop_check())
 
     def check_stop(self, step: int | None = None, state: Any = None) -> None:
         """If a stop was asked: save ``state`` at ``step`` (when given) and raise Interrupted."""

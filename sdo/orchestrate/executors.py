@@ -1,5 +1,13 @@
 """Executors: run tasks (groups of runs of one stage) in this process or as Ray tasks.
 
+Every executor has the same small interface (:class:`Executor`), over which ``runner.run_study``
+has one schedule loop: ``submit`` a task (its payloads, see :func:`payload`) and get a handle, ``wait``
+for finished tasks (``[(keys, outcomes or the exception that lost the task)]``), ``pending`` tasks,
+``capacity`` (how many tasks may be in flight at once; None: no limit), ``request_stop`` /
+``cancel_all`` / ``shutdown``. ``hooks`` are callbacks an executor that runs tasks in the driver
+calls (``on_start(keys)``, ``on_progress(ctx, done, total, info)``); a remote one ignores them and the
+driver reads progress from the store instead.
+
 A task is executed by :func:`run_group`, a plain function that only needs the store directory:
 it checks every upstream run it reads (artifacts against their sha256, JSON files against their
 records), opens each run (resuming from its newest readable checkpoint, truncating metrics past it;
@@ -16,7 +24,7 @@ import threading
 import time
 import traceback
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 from .context import Interrupted, RunContext, RunFailed
 from .registry import get_stage
@@ -28,7 +36,27 @@ class ExecutorError(Exception):
     """Refused before anything ran (e.g. GPUs asked where the cluster has none): exit 2."""
 
 
-def _payload(run, study_name: str, store: RunStore) -> dict:
+Finished = list[tuple[list[str], "list[dict] | BaseException"]]
+
+
+class Executor(Protocol):
+    """What ``runner.run_study`` needs of an executor (see the module doc)."""
+
+    name: str
+    capacity: int | None
+
+    def start(self) -> None: ...
+    def check_resources(self, tasks_resources: list[dict]) -> None: ...
+    def hooks(self, on_start: Callable | None = None, on_progress: Callable | None = None) -> None: ...
+    def submit(self, store: RunStore, payloads: list[dict]) -> Any: ...
+    def wait(self, timeout: float) -> Finished: ...
+    def pending(self) -> int: ...
+    def request_stop(self) -> None: ...
+    def cancel_all(self) -> None: ...
+    def shutdown(self) -> None: ...
+
+
+def payload(run, study_name: str, store: RunStore) -> dict:
     """What a worker needs to execute one planned run (JSON-able)."""
     inputs = {}
     for name, ref in run.inputs.items():
@@ -102,13 +130,13 @@ def run_group(store_root: str, runs: list[dict], modules: list[str], sys_path: l
             params=r["params"], config=r["config"], cfg=typed_run_config(r["kind"], r["config"]),
             run_dir=rd.path,
             inputs={k: ([Path(x) for x in v] if isinstance(v, list) else Path(v)) for k, v in r["inputs"].items()},
-            _run=rd, _stop=stop, _on_progress=on_progress, resumed_from=step,
+            rundir=rd, stop_check=stop, on_progress=on_progress, resumed_from=step,
         ))
     if on_start is not None:
         on_start([c.key for c in ctxs])
 
     def finish(ctx: RunContext, res: Any) -> None:
-        rd = ctx._run
+        rd = ctx.rundir
         if isinstance(res, RunFailed):
             rd.set_status("failed", reason=res.reason)
             outcomes[ctx.key] = {"key": ctx.key, "status": "failed", "reason": res.reason}
@@ -124,7 +152,7 @@ def run_group(store_root: str, runs: list[dict], modules: list[str], sys_path: l
 
     def abort(pending: list[RunContext], exc: BaseException) -> None:
         for ctx in pending:
-            rd = ctx._run
+            rd = ctx.rundir
             if isinstance(exc, (Interrupted, KeyboardInterrupt)):
                 outcomes[ctx.key] = {"key": ctx.key, "status": "partial", "reason": "interrupted"}
                 try:
@@ -170,13 +198,18 @@ def run_group(store_root: str, runs: list[dict], modules: list[str], sys_path: l
 
 # ---------------------------------------------------------------------------------- in-process
 class InProcessExecutor:
-    """Runs each task in the driver process, one at a time (the GPU machine's executor)."""
+    """Runs each task in the driver process, one at a time (the GPU machine's executor): ``submit``
+    queues it, ``wait`` runs it (so the driver replans between tasks)."""
 
     name = "inprocess"
+    capacity = 1
 
     def __init__(self, modules: list[str]):
         self.modules = modules
         self.stop_flag = threading.Event()
+        self.queue: list[tuple[RunStore, list[dict]]] = []
+        self.on_start: Callable | None = None
+        self.on_progress: Callable | None = None
 
     def start(self) -> None:
         pass
@@ -184,11 +217,35 @@ class InProcessExecutor:
     def check_resources(self, tasks_resources: list[dict]) -> None:
         pass  # the stage itself sees the local devices
 
+    def hooks(self, on_start: Callable | None = None, on_progress: Callable | None = None) -> None:
+        self.on_start, self.on_progress = on_start, on_progress
+
     def run(self, store: RunStore, payloads: list[dict], on_progress=None, on_start=None) -> list[dict]:
         return run_group(str(store.root), payloads, self.modules, None, self.stop_flag, on_progress, on_start)
 
+    def submit(self, store: RunStore, payloads: list[dict]) -> int:
+        self.queue.append((store, payloads))
+        return len(self.queue)
+
+    def wait(self, timeout: float) -> Finished:
+        """Run the oldest queued task to its end (``timeout`` does not apply: it runs here). An error
+        outside the runs (a stage that cannot be loaded) propagates, as in a plain call."""
+        if not self.queue:
+            return []
+        store, payloads = self.queue.pop(0)
+        keys = [p["key"] for p in payloads]
+        if self.on_start is not None:
+            self.on_start(keys)  # before anything runs (MLflow shows the runs as they are now)
+        return [(keys, self.run(store, payloads, on_progress=self.on_progress, on_start=self.on_start))]
+
+    def pending(self) -> int:
+        return len(self.queue)
+
     def request_stop(self) -> None:
         self.stop_flag.set()
+
+    def cancel_all(self) -> None:
+        self.queue.clear()
 
     def shutdown(self) -> None:
         pass
@@ -219,6 +276,7 @@ class RayExecutor:
     """Ray tasks: local ``ray.init()`` by default, ``address`` for a cluster."""
 
     name = "ray"
+    capacity = None
 
     def __init__(self, modules: list[str], address: str | None = None, init_kwargs: dict | None = None,
                  max_retries: int = 3):
@@ -259,6 +317,9 @@ class RayExecutor:
                 raise ExecutorError(
                     f"stage '{tr['stage']}' asks for {c:g} CPU per task but the largest Ray node has {max_cpu:g}")
 
+    def hooks(self, on_start: Callable | None = None, on_progress: Callable | None = None) -> None:
+        pass  # the tasks run elsewhere: the driver reads their progress from the store
+
     def submit(self, store: RunStore, payloads: list[dict]) -> Any:
         res = payloads[0]["resources"]
         ref = self._remote.options(
@@ -269,7 +330,7 @@ class RayExecutor:
         self.inflight[ref] = [p["key"] for p in payloads]
         return ref
 
-    def wait(self, timeout: float) -> list[tuple[list[str], list[dict] | BaseException]]:
+    def wait(self, timeout: float) -> Finished:
         import ray
 
         if not self.inflight:
@@ -283,6 +344,12 @@ class RayExecutor:
             except Exception as e:  # noqa: BLE001 - a task lost for good (retries exhausted)
                 done.append((keys, e))
         return done
+
+    def pending(self) -> int:
+        return len(self.inflight)
+
+    def request_stop(self) -> None:
+        pass  # the driver's stop file reaches the workers
 
     def cancel_all(self) -> None:
         import ray

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TextIO
 
-from .executors import ExecutorError, InProcessExecutor, RayExecutor, _payload
+from .executors import Executor, ExecutorError, InProcessExecutor, RayExecutor, payload
 from .plan import Plan, make_plan, write_lock
 from .registry import RegistryError, get_stage, stage_modules
 from .spec import SpecError, Study, load_study
@@ -89,8 +89,6 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
     into ``report_dir`` (default ``reports/<study>/``); a report error is printed, never raised.
 
     Raises SpecError / RegistryError / ExecutorError before anything is written."""
-    from .progress import make_reporter, print_summary
-
     stream = stream or sys.stdout
     study = load_study(spec_path, overrides)
     st = RunStore(store)
@@ -162,19 +160,11 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
         executor = "ray" if (ray_address or ray_available()) else "inprocess"
     if executor == "ray" and not _has_work(plan, retry_failed):
         executor = "inprocess"  # nothing left to run: no Ray instance to start or join
-    if executor == "ray":
-        ex = RayExecutor(modules, address=ray_address, init_kwargs=ray_init)
-    elif executor == "inprocess":
-        ex = InProcessExecutor(modules)
-    else:
-        raise EngineError(f"--executor: unknown executor '{executor}' (inprocess or ray)")
-
+    ex = _make_executor(executor, modules, ray_address, ray_init)
     try:  # refuse impossible resource requests before anything is written
         ex.start()
-        if isinstance(ex, RayExecutor):
-            need = [{"stage": sp.name, **sp.spec.model.resources.model_dump()} for sp in plan.stages.values()
-                    if any(r.status not in ("done", "frozen") for r in sp.runs)]
-            ex.check_resources(need)
+        ex.check_resources([{"stage": sp.name, **sp.spec.model.resources.model_dump()} for sp in plan.stages.values()
+                            if any(r.status not in ("done", "frozen") for r in sp.runs)])
     except ExecutorError:
         ex.shutdown()
         raise
@@ -210,9 +200,7 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
         got_signal.append(signum)
         stop.set()
         st.request_stop()
-        ex_stop = getattr(ex, "request_stop", None)
-        if ex_stop:
-            ex_stop()
+        ex.request_stop()
         what = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
         reporter.message(f"{what}: stopping after a checkpoint (again to abort at once)")
 
@@ -221,7 +209,6 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
         for sig in (signal.SIGINT, signal.SIGTERM):  # SIGTERM: what a scheduler or `docker stop` sends
             old_handlers[sig] = signal.signal(sig, on_sigint)
 
-    attempted: dict[str, int] = {}
     sync_error: list[str] = []
     last_sync = [time.monotonic()]
     by_key: dict = {}
@@ -271,64 +258,9 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
             tracker.sync_plan(plan)  # catch up on anything produced elsewhere (e.g. a GPU machine)
         except Exception as e:  # noqa: BLE001
             sync_error.append(f"{type(e).__name__}: {e}")
+    ex.hooks(on_start=sync, on_progress=on_progress)
     try:
-        if isinstance(ex, InProcessExecutor):
-            while not stop.is_set():
-                replan()
-                tasks = [t for t in plan.tasks() if all(attempted.get(r.key, 0) < 2 for r in t)]
-                if not tasks:
-                    break
-                task = tasks[0]
-                for r in task:
-                    attempted[r.key] = attempted.get(r.key, 0) + 1
-                    reporter.run_started(r)
-                sync([r.key for r in task])
-                outcomes = ex.run(st, [_payload(r, study.name, st) for r in task], on_progress=on_progress,
-                                  on_start=lambda keys: sync(keys))
-                for o in outcomes:
-                    reporter.run_finished(by_key[o["key"]], o["status"], o["reason"])
-                sync([o["key"] for o in outcomes])
-                if any(o["status"] == "partial" for o in outcomes):
-                    stop.set()
-        else:
-            inflight: set[str] = set()
-            stop_since = None
-            while True:
-                replan()
-                if not stop.is_set():
-                    for task in plan.tasks():
-                        if any(r.key in inflight or attempted.get(r.key, 0) >= 2 for r in task):
-                            continue
-                        for r in task:
-                            attempted[r.key] = attempted.get(r.key, 0) + 1
-                            inflight.add(r.key)
-                            reporter.run_started(r)
-                        ex.submit(st, [_payload(r, study.name, st) for r in task])
-                elif stop_since is None:
-                    stop_since = time.monotonic()
-                if not ex.inflight:
-                    break
-                for keys, out in ex.wait(timeout=1.0):
-                    inflight -= set(keys)
-                    if isinstance(out, BaseException):
-                        for k in keys:
-                            rd = st.run(k)
-                            if rd.state() != "done":
-                                rd.set_status("failed", reason=f"task lost: {type(out).__name__}: {out}")
-                            reporter.run_finished(by_key[k], rd.state(), rd.status().get("reason"))
-                    else:
-                        for o in out:
-                            reporter.run_finished(by_key[o["key"]], o["status"], o["reason"])
-                    sync(keys)
-                for k in inflight:
-                    p = st.run(k).progress()
-                    if p and k in by_key:
-                        reporter.run_progress(by_key[k], p["done"], p["total"], p.get("info", {}))
-                if tracker is not None and time.monotonic() - last_sync[0] > sync_every:
-                    last_sync[0] = time.monotonic()
-                    sync(inflight)
-                if stop_since is not None and time.monotonic() - stop_since > 120:
-                    ex.cancel_all()
+        _schedule(ex, st, study.name, replan, stop, reporter, sync, tracker, sync_every, last_sync, by_key)
     finally:
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
@@ -367,6 +299,67 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
         code = EXIT_TERMINATED if got_signal and got_signal[0] == signal.SIGTERM else EXIT_INTERRUPTED
     return StudyResult(plan, code, interrupted, failed, tracking_uri,
                        headline=outcome.headline if outcome is not None else None)
+
+
+def _make_executor(executor: str, modules: list[str], ray_address: str | None, ray_init: dict | None) -> Executor:
+    if executor == "ray":
+        return RayExecutor(modules, address=ray_address, init_kwargs=ray_init)
+    if executor == "inprocess":
+        return InProcessExecutor(modules)
+    raise EngineError(f"--executor: unknown executor '{executor}' (inprocess or ray)")
+
+
+def _schedule(ex: Executor, st: RunStore, study_name: str, replan, stop: threading.Event, reporter, sync,
+              tracker, sync_every: float, last_sync: list[float], by_key: dict) -> None:
+    """The schedule loop, one for every executor: replan (locking finished validation stages), submit
+    the ready tasks while the executor has room (each run tried twice at most), wait for finished
+    ones, report; after a stop nothing more is submitted, and tasks still running after 120 s are
+    cancelled. A task that returns a partial run (it saw the stop) stops the study."""
+    attempted: dict[str, int] = {}
+    inflight: set[str] = set()
+    stop_since = None
+    while True:
+        if stop.is_set() and not ex.pending():
+            break
+        plan = replan()
+        if not stop.is_set():
+            for task in plan.tasks():
+                if ex.capacity is not None and ex.pending() >= ex.capacity:
+                    break
+                if any(r.key in inflight or attempted.get(r.key, 0) >= 2 for r in task):
+                    continue
+                for r in task:
+                    attempted[r.key] = attempted.get(r.key, 0) + 1
+                    inflight.add(r.key)
+                    reporter.run_started(r)
+                ex.submit(st, [payload(r, study_name, st) for r in task])
+        elif stop_since is None:
+            stop_since = time.monotonic()
+        if not ex.pending():
+            break
+        for keys, out in ex.wait(timeout=1.0):
+            inflight -= set(keys)
+            if isinstance(out, BaseException):  # a task lost for good (e.g. its worker died, retries spent)
+                for k in keys:
+                    rd = st.run(k)
+                    if rd.state() != "done":
+                        rd.set_status("failed", reason=f"task lost: {type(out).__name__}: {out}")
+                    reporter.run_finished(by_key[k], rd.state(), rd.status().get("reason"))
+            else:
+                for o in out:
+                    reporter.run_finished(by_key[o["key"]], o["status"], o["reason"])
+                if any(o["status"] == "partial" for o in out):
+                    stop.set()
+            sync(keys)
+        for k in inflight:  # tasks running elsewhere: their progress, from the store
+            p = st.run(k).progress()
+            if p and k in by_key:
+                reporter.run_progress(by_key[k], p["done"], p["total"], p.get("info", {}))
+        if inflight and tracker is not None and time.monotonic() - last_sync[0] > sync_every:
+            last_sync[0] = time.monotonic()
+            sync(inflight)
+        if stop_since is not None and time.monotonic() - stop_since > 120:
+            ex.cancel_all()
 
 
 def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite:///mlflow.db", only=None,
@@ -409,9 +402,9 @@ def verify_study(spec_path, *, overrides=(), store="runs", only=None, stream: Te
     for k in keys:
         rd = st.run(k)
         probs = rd.problems(deep=True, cached=False)
-        for step, path in rd.ckpt._list():
+        for step, path in rd.ckpt.files():
             try:
-                rd.ckpt._load(path)
+                rd.ckpt.read(path)
             except Exception as e:  # noqa: BLE001
                 probs.append(f"{path}: unreadable checkpoint ({type(e).__name__}); the previous one will be used")
         for p in probs:
