@@ -47,7 +47,7 @@ from typing import Any
 
 from sdo.study import ROLES, SWEPT, resolve_sdo
 
-from .spec import StageSpec, Study, ValidationStage, canonical_json, display_path, sha256_json
+from .spec import StageSpec, Study, canonical_json, display_path, sha256_json
 from .store import RunStore, StoreError, read_json, read_json_checked, sha256_file
 
 SDO_ROOT = Path(__file__).resolve().parents[1]
@@ -389,6 +389,205 @@ def check_names(study: Study, names: list[str]) -> None:
                                     f"'{r}' is not a trajectory of the dataset of stage '{ref.stage}'")
 
 
+@dataclass
+class _StageInputs:
+    """What a stage's runs consume, resolved against the upstream stages already planned."""
+
+    ids: dict[str, Any] = field(default_factory=dict)  # name -> part of the run identity (None: not known yet)
+    basis: dict[str, Any] = field(default_factory=dict)  # name -> the same, upstream runs named by their bases
+    ctx: dict[str, Any] = field(default_factory=dict)  # name -> {"runs": [keys]} | {"path": str}
+    deps: list[str] = field(default_factory=list)  # upstream run keys
+    state: str = "done"  # done | waiting | blocked
+    lock: dict | None = None  # the upstream validation stage's lock
+
+    @property
+    def unknown(self) -> bool:
+        return any(v is None for v in self.ids.values())
+
+
+def _stage_inputs(spec: StageSpec, stages: dict[str, StagePlan], art_hash: dict[Path, str]) -> _StageInputs:
+    inp = _StageInputs()
+    for in_name, ref in spec.inputs.items():
+        if ref.kind == "artifact":
+            if ref.path not in art_hash:
+                art_hash[ref.path] = sha256_file(ref.path)
+            inp.ids[in_name] = inp.basis[in_name] = "sha256:" + art_hash[ref.path]
+            inp.ctx[in_name] = {"path": str(ref.path)}
+            continue
+        up = stages[ref.stage]
+        if up.kind == "validation":  # a lock
+            inp.ctx[in_name] = {"path": str(up.lock_path)}
+            if up.lock is None:
+                inp.state = "blocked" if up.status == "failed" else "waiting"
+                inp.ids[in_name] = None
+            else:
+                inp.lock = up.lock
+                inp.ids[in_name] = inp.basis[in_name] = "lock:" + lock_hash(up.lock)
+            continue
+        keys = [r.key for r in up.runs]
+        inp.ctx[in_name] = {"runs": keys}
+        if any(k is None for k in keys):
+            inp.state = "waiting" if inp.state == "done" else inp.state
+            inp.ids[in_name] = None
+            continue
+        inp.ids[in_name] = sorted(keys)
+        inp.basis[in_name] = sorted(r.basis for r in up.runs)
+        inp.deps += keys
+        if any(r.status in ("failed", "blocked") for r in up.runs):
+            inp.state = "blocked"
+        elif inp.state == "done" and any(r.status != "done" for r in up.runs):
+            inp.state = "waiting"
+    return inp
+
+
+@dataclass
+class _Planning:
+    """One stage being planned: what every planner shares (its spec, inputs, base config, the store)."""
+
+    name: str
+    spec: StageSpec
+    inputs: _StageInputs
+    store: RunStore
+    memo: _Memo
+    cv: str
+    res: dict = field(init=False)  # the stage's resources (one dict for all its runs)
+
+    def __post_init__(self):
+        self.res = self.m.resources.model_dump()
+
+    @property
+    def m(self):
+        return self.spec.model
+
+    def base_cfg(self) -> dict:
+        """The run config before the SDO overlay (a fresh copy)."""
+        return {f: getattr(self.m, f).model_dump(mode="json") for f in self.m.run_fields()}
+
+    def cfg(self, condition: str, cell: dict | None = None, lock: dict | None = None) -> dict:
+        cfg = json.loads(json.dumps(self.base_cfg()))
+        cfg["sdo"] = resolve_sdo(cfg["sdo"], condition, cell=cell, lock=lock)
+        return cfg
+
+    def run(self, condition: str, params: dict, seed: int, cfg: dict, rnd: int | None = None) -> PlannedRun:
+        """A planned run: its identity, key and status (key None while an input is not known)."""
+        m, inp = self.m, self.inputs
+        if inp.unknown:
+            return PlannedRun(None, self.name, m.kind, condition, seed, params,
+                              "blocked" if inp.state == "blocked" else "waiting", self.res, rnd, cfg, {},
+                              list(inp.deps), inp.ctx, "needs the lock of its validation stage")
+        ident = {"kind": m.kind, "config": cfg, "condition": condition, "params": params, "seed": seed,
+                 "code_version": self.cv, "inputs": inp.ids}
+        key = run_key(ident)
+        status, note = _status(self.memo, key, inp.state)
+        return PlannedRun(key, self.name, m.kind, condition, seed, params, status, self.res,
+                          rnd, cfg, ident, list(inp.deps), inp.ctx, note, _basis(ident, inp.basis))
+
+
+def _plan_single(p: _Planning) -> StagePlan:
+    """dataset, pretrain, calibration: one run (the stage's seed), no condition."""
+    sp = StagePlan(p.name, p.m.kind, p.spec, [], "todo")
+    sp.runs.append(p.run("", {}, p.m.seed, p.base_cfg()))
+    return sp
+
+
+def _plan_conditions(p: _Planning) -> StagePlan:
+    """diagnostic, formal: every condition x seed, the SDO values from the validation lock."""
+    m, lock = p.m, p.inputs.lock
+    sp = StagePlan(p.name, m.kind, p.spec, [], "todo")
+    for cond in m.conditions:
+        for seed in m.seeds:
+            sp.runs.append(p.run(cond, {}, seed, p.cfg(cond, lock=lock["locked"] if lock is not None else {})))
+    return sp
+
+
+def _grid(axes: dict[str, list[float]]) -> list[dict]:
+    return [dict(zip(SWEPT, combo)) for combo in itertools.product(*(axes[k] for k in SWEPT))]
+
+
+def _plan_validation(p: _Planning) -> StagePlan:
+    """validation: the grid x seeds, then each refine round around the previous round's best cell
+    (placeholders until that round is finished); frozen (shown, never run) once its lock file exists."""
+    m, name, memo, res = p.m, p.name, p.memo, p.res
+    sp = StagePlan(name, m.kind, p.spec, [], "todo")
+    sp.lock_path = p.spec.lock_path(p.store.root)
+    sp.lock = read_lock(sp.lock_path)
+    axes = {k: [_r(v) for v in getattr(m.grid, k)] for k in SWEPT}
+    if not p.inputs.unknown:
+        round0 = [p.run("sdo", cell, seed, p.cfg("sdo", cell=cell), 0) for cell in _grid(axes) for seed in m.seeds]
+        sp.basis = sha256_json(sorted(r.basis for r in round0))
+    if sp.lock is not None:
+        sp.status = "frozen"
+        if sp.lock.get("basis") and sp.basis and sp.lock["basis"] != sp.basis:
+            sp.lock_stale = (f"{display_path(sp.lock_path)}: the lock of stage '{name}' was chosen from other runs than "
+                             f"this spec sweeps (grid, seeds, settings or an upstream stage changed); "
+                             f"delete it to sweep again, or pass --reuse-lock to keep its values")
+        for c in sp.lock.get("candidates", []):  # shown, never run again
+            for rr in c.get("runs", []):
+                try:
+                    st = memo.state(rr["key"])
+                except StoreError as e:
+                    raise ValueError(f"lock file {sp.lock_path}: {e.message}") from None
+                sp.runs.append(PlannedRun(rr["key"], name, m.kind, "sdo", rr["seed"],
+                                          {k: c[k] for k in SWEPT}, st if st in FINISHED else "frozen",
+                                          res, c.get("round"), note="frozen by lock file"))
+        return sp
+    all_runs: list[PlannedRun] = []
+    seen: set[str] = set()
+    for rnd in range(m.refine.rounds + 1):
+        round_runs = []
+        for cell in _grid(axes):
+            cfg = p.cfg("sdo", cell=cell)
+            for seed in m.seeds:
+                r = p.run("sdo", cell, seed, cfg, rnd)
+                if r.key is not None and r.key in seen:
+                    continue  # the same cell in an earlier round: one run
+                if r.key is not None:
+                    seen.add(r.key)
+                round_runs.append(r)
+        all_runs += round_runs
+        if rnd == m.refine.rounds:
+            break
+        if p.inputs.unknown or any(r.status not in FINISHED for r in round_runs):
+            # later rounds: placeholders until this round is finished
+            n_cells = math.prod(m.refine.points if len(set(axes[k])) > 1 else 1 for k in SWEPT)
+            for later in range(rnd + 1, m.refine.rounds + 1):
+                for _ in range(n_cells):
+                    for seed in m.seeds:
+                        all_runs.append(PlannedRun(None, name, m.kind, "sdo", seed, {}, "waiting", res, later,
+                                                   note=f"refine round {later}: after round {later - 1}"))
+            break
+        best = select_best(_cell_table(p.store, all_runs))
+        if best is None:
+            break  # every cell failed: the stage fails below
+        axes = {k: refine_axis(axes[k], best[k], m.refine.points, m.refine.shrink) for k in SWEPT}
+    sp.runs = all_runs
+    if all_runs and all(r.status in FINISHED for r in all_runs) and all(r.key for r in all_runs):
+        sp.candidates = _cell_table(p.store, all_runs)
+        sp.ready_to_lock = select_best(sp.candidates) is not None
+    return sp
+
+
+# how a stage of each kind expands into runs (a new stage kind adds its planner here)
+PLANNERS = {
+    "dataset": _plan_single, "pretrain": _plan_single, "calibration": _plan_single,
+    "validation": _plan_validation, "diagnostic": _plan_conditions, "formal": _plan_conditions,
+}
+
+
+def _stage_status(sp: StagePlan) -> str:
+    """A stage's status from its runs' (a frozen validation stage keeps 'frozen')."""
+    sts = {r.status for r in sp.runs}
+    if sts <= {"done"} and sp.kind != "validation":
+        return "done"
+    if "failed" in sts or "blocked" in sts or (sp.kind == "validation" and sts <= set(FINISHED) and not sp.ready_to_lock):
+        return "failed" if sts <= {"done", "failed", "blocked"} else "partial"
+    if sts & {"partial", "done"}:
+        return "partial"
+    if sts <= {"waiting", "blocked"}:
+        return "waiting"
+    return "todo"
+
+
 def make_plan(study: Study, store: RunStore | str | Path, *, code_version_override: str | None = None,
               only: str | None = None) -> Plan:
     store = store if isinstance(store, RunStore) else RunStore(store)
@@ -404,146 +603,9 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
     memo = _Memo(store)
     for name in names:
         spec = study.stages[name]
-        m = spec.model
-        res = m.resources.model_dump()
-        base_cfg = {f: getattr(m, f).model_dump(mode="json") for f in m.run_fields()}
-        # ---- inputs
-        inputs_id: dict[str, Any] = {}
-        inputs_basis: dict[str, Any] = {}
-        inputs_ctx: dict[str, Any] = {}
-        deps: list[str] = []
-        deps_state = "done"
-        lock = None
-        for in_name, ref in spec.inputs.items():
-            if ref.kind == "artifact":
-                if ref.path not in art_hash:
-                    art_hash[ref.path] = sha256_file(ref.path)
-                inputs_id[in_name] = inputs_basis[in_name] = "sha256:" + art_hash[ref.path]
-                inputs_ctx[in_name] = {"path": str(ref.path)}
-                continue
-            up = stages[ref.stage]
-            if up.kind == "validation":  # a lock
-                inputs_ctx[in_name] = {"path": str(up.lock_path)}
-                if up.lock is None:
-                    deps_state = "blocked" if up.status == "failed" else "waiting"
-                    inputs_id[in_name] = None
-                else:
-                    lock = up.lock
-                    inputs_id[in_name] = inputs_basis[in_name] = "lock:" + lock_hash(lock)
-                continue
-            keys = [r.key for r in up.runs]
-            inputs_ctx[in_name] = {"runs": keys}
-            if any(k is None for k in keys):
-                deps_state = "waiting" if deps_state == "done" else deps_state
-                inputs_id[in_name] = None
-                continue
-            inputs_id[in_name] = sorted(keys)
-            inputs_basis[in_name] = sorted(r.basis for r in up.runs)
-            deps += keys
-            if any(r.status in ("failed", "blocked") for r in up.runs):
-                deps_state = "blocked"
-            elif deps_state == "done" and any(r.status != "done" for r in up.runs):
-                deps_state = "waiting"
-        unknown = any(v is None for v in inputs_id.values())
-
-        def mk(condition: str, params: dict, seed: int, cfg: dict, rnd: int | None = None) -> PlannedRun:
-            if unknown:
-                return PlannedRun(None, name, m.kind, condition, seed, params, "blocked" if deps_state == "blocked" else "waiting",
-                                  res, rnd, cfg, {}, list(deps), inputs_ctx, "needs the lock of its validation stage")
-            ident = {"kind": m.kind, "config": cfg, "condition": condition, "params": params, "seed": seed,
-                     "code_version": cv, "inputs": inputs_id}
-            key = run_key(ident)
-            status, note = _status(memo, key, deps_state)
-            return PlannedRun(key, name, m.kind, condition, seed, params, status, res,
-                              rnd, cfg, ident, list(deps), inputs_ctx, note, _basis(ident, inputs_basis))
-
-        def round0() -> list[PlannedRun]:
-            runs = []
-            for combo in itertools.product(*(axes[k] for k in SWEPT)):
-                cell = dict(zip(SWEPT, combo))
-                cfg = json.loads(json.dumps(base_cfg))
-                cfg["sdo"] = resolve_sdo(cfg["sdo"], "sdo", cell=cell)
-                runs += [mk("sdo", cell, seed, cfg, 0) for seed in m.seeds]
-            return runs
-
-        sp = StagePlan(name, m.kind, spec, [], "todo")
-        if isinstance(m, ValidationStage):
-            sp.lock_path = spec.lock_path(store.root)
-            sp.lock = read_lock(sp.lock_path)
-            axes = {k: [_r(v) for v in getattr(m.grid, k)] for k in SWEPT}
-            if not unknown:
-                sp.basis = sha256_json(sorted(r.basis for r in round0()))
-            if sp.lock is not None:
-                sp.status = "frozen"
-                if sp.lock.get("basis") and sp.basis and sp.lock["basis"] != sp.basis:
-                    sp.lock_stale = (f"{display_path(sp.lock_path)}: the lock of stage '{name}' was chosen from other runs than "
-                                     f"this spec sweeps (grid, seeds, settings or an upstream stage changed); "
-                                     f"delete it to sweep again, or pass --reuse-lock to keep its values")
-                for c in sp.lock.get("candidates", []):  # shown, never run again
-                    for rr in c.get("runs", []):
-                        try:
-                            st = memo.state(rr["key"])
-                        except StoreError as e:
-                            raise ValueError(f"lock file {sp.lock_path}: {e.message}") from None
-                        sp.runs.append(PlannedRun(rr["key"], name, m.kind, "sdo", rr["seed"],
-                                                  {k: c[k] for k in SWEPT}, st if st in FINISHED else "frozen",
-                                                  res, c.get("round"), note="frozen by lock file"))
-                stages[name] = sp
-                continue
-            all_runs: list[PlannedRun] = []
-            seen: set[str] = set()
-            for rnd in range(m.refine.rounds + 1):
-                cells = [dict(zip(SWEPT, combo)) for combo in itertools.product(*(axes[k] for k in SWEPT))]
-                round_runs = []
-                for cell in cells:
-                    cfg = json.loads(json.dumps(base_cfg))
-                    cfg["sdo"] = resolve_sdo(cfg["sdo"], "sdo", cell=cell)
-                    for seed in m.seeds:
-                        r = mk("sdo", cell, seed, cfg, rnd)
-                        if r.key is not None and r.key in seen:
-                            continue  # the same cell in an earlier round: one run
-                        if r.key is not None:
-                            seen.add(r.key)
-                        round_runs.append(r)
-                all_runs += round_runs
-                if rnd == m.refine.rounds:
-                    break
-                if unknown or any(r.status not in FINISHED for r in round_runs):
-                    # later rounds: placeholders until this round is finished
-                    n_cells = math.prod(m.refine.points if len(set(axes[k])) > 1 else 1 for k in SWEPT)
-                    for later in range(rnd + 1, m.refine.rounds + 1):
-                        for _ in range(n_cells):
-                            for seed in m.seeds:
-                                all_runs.append(PlannedRun(None, name, m.kind, "sdo", seed, {}, "waiting", res, later,
-                                                           note=f"refine round {later}: after round {later - 1}"))
-                    break
-                best = select_best(_cell_table(store, all_runs))
-                if best is None:
-                    break  # every cell failed: the stage fails below
-                axes = {k: refine_axis(axes[k], best[k], m.refine.points, m.refine.shrink) for k in SWEPT}
-            sp.runs = all_runs
-            if all_runs and all(r.status in FINISHED for r in all_runs) and all(r.key for r in all_runs):
-                sp.candidates = _cell_table(store, all_runs)
-                sp.ready_to_lock = select_best(sp.candidates) is not None
-        elif m.kind in ("diagnostic", "formal"):
-            for cond in m.conditions:
-                for seed in m.seeds:
-                    cfg = json.loads(json.dumps(base_cfg))
-                    cfg["sdo"] = resolve_sdo(cfg["sdo"], cond, lock=lock["locked"] if lock is not None else {})
-                    sp.runs.append(mk(cond, {}, seed, cfg))
-        else:
-            sp.runs.append(mk("", {}, m.seed, base_cfg))
-        sts = {r.status for r in sp.runs}
-        if sts <= {"done"} and sp.kind != "validation":
-            sp.status = "done"
-        elif "failed" in sts or "blocked" in sts or (sp.kind == "validation" and sts <= set(FINISHED) and not sp.ready_to_lock):
-            sp.status = "failed" if sts <= {"done", "failed", "blocked"} else "partial"
-        elif sts & {"partial", "done"}:
-            sp.status = "partial"
-        elif sts <= {"waiting", "blocked"}:
-            sp.status = "waiting"
-        else:
-            sp.status = "todo"
+        sp = PLANNERS.get(spec.model.kind, _plan_single)(_Planning(name, spec, _stage_inputs(spec, stages, art_hash), store, memo, cv))
+        if sp.status != "frozen":
+            sp.status = _stage_status(sp)
         stages[name] = sp
     return Plan(study, store, cv, stages)
 
