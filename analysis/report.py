@@ -388,77 +388,119 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
         missing.append("runs: the store has no runs")
     T.atomic_write_text(out / "runs.csv", runs.to_csv(index=False))
     T.atomic_write_text(out / "provenance.json", _dump_json(provenance))
+    curves = _curves(tables, missing)
 
+    # in this order on the page (and in ``missing``)
+    artifacts: list[_Artifact] = []
+    artifacts += _fig3_validation(tables, runs, missing)
+    artifacts += _fig4_spearman(tables, missing)
+    artifacts += _table_forecast_baselines(tables, missing)
+    artifacts += _table_prior_sanity(tables, missing)
+    artifacts += _fig5_diagnostic(runs, curves, missing)
+    formal_artifacts, paired = _formal(runs, missing, n_boot=n_boot, seed=seed, alpha=alpha)
+    artifacts += formal_artifacts
+    T.atomic_write_text(out / "paired.json", _dump_json(paired))
+    artifacts += _training_curves(curves)
+    artifacts += _table_zero_action(runs, missing)
+    artifacts += _table3_roles(tables, missing)
+    artifacts += _table4_settings(tables, missing)
+
+    files, built, skipped = _build_stale(artifacts, out, force, missing, study, provenance)
+
+    from analysis.headline import build_headline
+
+    head = build_headline(tables, study, paired)
+    T.atomic_write_text(out / "headline.txt", head.text())
+    if tables.stages is not None and len(tables.stages):
+        T.atomic_write_text(out / "stages.csv", tables.stages.to_csv(index=False))
+    index = out / "index.html"
+    T.atomic_write_text(index, _render_index(study, artifacts, files, missing, paired, provenance, runs, head))
+    return ReportResult(out_dir=out, index_html=index, built=built, skipped=skipped, missing=missing,
+                        files=files, paired=paired, headline=head)
+
+
+def _curves(tables: StudyTables, missing: list[str]) -> pd.DataFrame | None:
+    """The training curves with numeric steps and values (None, noted in ``missing``, where unusable)."""
     curves = tables.curves
     if curves is None or len(curves) == 0:
         missing.append("curves: no training curves recorded")
-        curves = None
-    else:
-        need = [c for c in ("stage", "condition", "seed", "step", "metric", "value") if c not in curves.columns]
-        if need:
-            missing.append(f"curves: missing column(s) {need}; training curves not drawn")
-            curves = None
-        else:
-            curves = curves.copy()
-            curves["value"] = pd.to_numeric(curves["value"], errors="coerce")
-            curves["step"] = pd.to_numeric(curves["step"], errors="coerce")
+        return None
+    need = [c for c in ("stage", "condition", "seed", "step", "metric", "value") if c not in curves.columns]
+    if need:
+        missing.append(f"curves: missing column(s) {need}; training curves not drawn")
+        return None
+    curves = curves.copy()
+    curves["value"] = pd.to_numeric(curves["value"], errors="coerce")
+    curves["step"] = pd.to_numeric(curves["step"], errors="coerce")
+    return curves
 
-    artifacts: list[_Artifact] = []
 
-    # ---- Fig. 3: validation candidates
+def _fig3_validation(tables: StudyTables, runs: pd.DataFrame, missing: list[str]) -> list[_Artifact]:
+    """Fig. 3: validation candidates."""
     val = _check_stage(runs, "validation", missing)
-    if not val.empty:
-        cols = ["stage", "condition", "seed", "eval_return", *F.SWEEP_PARAMS]
-        val_in = canonical_order(_coerce_seed(val[cols]))
-        if not tables.lock:
-            missing.append("lock: no locked configuration recorded; Fig. 3 drawn without the diamond")
-        lock = dict(tables.lock) if tables.lock else None
-        artifacts.append(_figure_artifact(
-            "fig3_validation", "Fig. 3 — validation candidates",
-            "Repeated multi-seed validation candidates (points: seeds; bars: mean ± sd); the diamond marks "
-            "the configuration locked before the formal study.",
-            (val_in, lock), lambda: F.fig_validation_candidates(val_in, lock)))
+    if val.empty:
+        return []
+    cols = ["stage", "condition", "seed", "eval_return", *F.SWEEP_PARAMS]
+    val_in = canonical_order(_coerce_seed(val[cols]))
+    if not tables.lock:
+        missing.append("lock: no locked configuration recorded; Fig. 3 drawn without the diamond")
+    lock = dict(tables.lock) if tables.lock else None
+    return [_figure_artifact(
+        "fig3_validation", "Fig. 3 — validation candidates",
+        "Repeated multi-seed validation candidates (points: seeds; bars: mean ± sd); the diamond marks "
+        "the configuration locked before the formal study.",
+        (val_in, lock), lambda: F.fig_validation_candidates(val_in, lock))]
 
-    # ---- Fig. 4: Spearman
+
+def _fig4_spearman(tables: StudyTables, missing: list[str]) -> list[_Artifact]:
+    """Fig. 4 and its tables: Spearman correlation of the energies with the prediction error."""
     sp = tables.spearman
     if sp is None or len(sp) == 0:
         missing.append("spearman: no energy-error analysis recorded; Fig. 4 not built")
-    else:
-        need = [c for c in ("horizon", "energy", "rho") if c not in sp.columns]
-        if need:
-            missing.append(f"spearman: missing column(s) {need}; Fig. 4 not built")
-        else:
-            sp_in = canonical_order(sp.copy())
-            wi = tables.spearman_within
-            wi_in = canonical_order(wi.copy()) if wi is not None and len(wi) and "clip" in wi.columns else None
-            artifacts.append(_figure_artifact(
-                "fig4_spearman", "Fig. 4 — energy vs prediction error",
-                "Spearman correlation of E_SDO, E_lat and E_ref with composite future-state error by "
-                "horizon, pooled over the validation clips"
-                + (" (left) and within each clip (right)" if wi_in is not None else "")
-                + "; bands are block-bootstrap 95% CIs.", (sp_in, wi_in), lambda: F.fig_spearman(sp_in, wi_in)))
-            artifacts.append(_table_artifact("table_spearman", "Spearman table (pooled)", "", sp_in,
-                                             {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
-            if wi_in is not None:
-                artifacts.append(_table_artifact("table_spearman_within", "Spearman table (within clip)", "", wi_in,
-                                                 {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
+        return []
+    need = [c for c in ("horizon", "energy", "rho") if c not in sp.columns]
+    if need:
+        missing.append(f"spearman: missing column(s) {need}; Fig. 4 not built")
+        return []
+    sp_in = canonical_order(sp.copy())
+    wi = tables.spearman_within
+    wi_in = canonical_order(wi.copy()) if wi is not None and len(wi) and "clip" in wi.columns else None
+    out = [_figure_artifact(
+        "fig4_spearman", "Fig. 4 — energy vs prediction error",
+        "Spearman correlation of E_SDO, E_lat and E_ref with composite future-state error by "
+        "horizon, pooled over the validation clips"
+        + (" (left) and within each clip (right)" if wi_in is not None else "")
+        + "; bands are block-bootstrap 95% CIs.", (sp_in, wi_in), lambda: F.fig_spearman(sp_in, wi_in))]
+    out.append(_table_artifact("table_spearman", "Spearman table (pooled)", "", sp_in,
+                               {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
+    if wi_in is not None:
+        out.append(_table_artifact("table_spearman_within", "Spearman table (within clip)", "", wi_in,
+                                   {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
+    return out
 
-    # ---- forecast baselines and prior sanity (issue 18)
+
+def _table_forecast_baselines(tables: StudyTables, missing: list[str]) -> list[_Artifact]:
+    """The predictor's forecasts against simple baselines (issue 18)."""
     fc = tables.forecast
     if fc is None or len(fc) == 0:
         missing.append("forecast_baselines: no forecast-baseline table recorded")
-    else:
-        artifacts.append(_table_artifact(
-            "table_forecast_baselines", "Forecast baselines",
-            "MSE (normalised state, pretraining statistics) of the predictor's refined and coarse futures and "
-            "of hold-last, constant-velocity and ridge forecasts, on never-seen clips and held-out blocks.",
-            T.table_forecast(fc), {"refined": ".4g", "coarse": ".4g", "hold_last": ".4g",
-                                   "constant_velocity": ".4g", "linear": ".4g"}))
+        return []
+    return [_table_artifact(
+        "table_forecast_baselines", "Forecast baselines",
+        "MSE (normalised state, pretraining statistics) of the predictor's refined and coarse futures and "
+        "of hold-last, constant-velocity and ridge forecasts, on never-seen clips and held-out blocks.",
+        T.table_forecast(fc), {"refined": ".4g", "coarse": ".4g", "hold_last": ".4g",
+                               "constant_velocity": ".4g", "linear": ".4g"})]
+
+
+def _table_prior_sanity(tables: StudyTables, missing: list[str]) -> list[_Artifact]:
+    """The prior's sanity table (issue 18); the prior's warnings go to ``missing``."""
+    out = []
     ps = tables.prior_sanity
     if ps is None or len(ps) == 0:
         missing.append("prior_sanity: no prior-sanity table recorded")
     else:
-        artifacts.append(_table_artifact(
+        out.append(_table_artifact(
             "table_prior_sanity", "Prior sanity",
             "d_state (Eqs. 15-18) of a perfect tracker (the reference frame) to the prior's target vs to the "
             "previous reference frame (hold-last), and a perfect tracker's mean agreement (Eq. 19).",
@@ -466,43 +508,44 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
                                          "mean_agreement_perfect_tracker": ".3f"}))
     for w in tables.prior_warnings or []:
         missing.append(f"WARNING: {w}")
+    return out
 
-    # ---- Fig. 5: diagnostic
+
+def _fig5_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None, missing: list[str]) -> list[_Artifact]:
+    """Fig. 5: the ungated-prior diagnostic."""
     diag = _check_stage(runs, "diagnostic", missing)
-    if not diag.empty:
-        diag_in = canonical_order(_coerce_seed(diag[["stage", "condition", "seed", "eval_return"]]))
-        dcurves = None
-        if curves is not None:
-            dcurves = _stage_rows(curves.assign(kind=curves["stage"]), "diagnostic")
-            dcurves = dcurves[dcurves["metric"] == "train/mimic_return"].drop(columns="kind")
-            dcurves = None if dcurves.empty else canonical_order(dcurves)
-        if dcurves is None:
-            missing.append("diagnostic stage: no training-return curves; Fig. 5(a) left empty")
-        for c in CONDITIONS:
-            if c not in set(diag_in["condition"]):
-                missing.append(f"diagnostic stage: no finished {c} run")
-        artifacts.append(_figure_artifact(
-            "fig5_diagnostic", "Fig. 5 — ungated-prior diagnostic",
-            "(a) training return (includes the SDO bonus) and (b) deterministic return under the common "
-            "SDO-free evaluator for baseline, ungated prior and full SDO.",
-            (diag_in, dcurves), lambda: F.fig_diagnostic(diag_in, dcurves)))
+    if diag.empty:
+        return []
+    diag_in = canonical_order(_coerce_seed(diag[["stage", "condition", "seed", "eval_return"]]))
+    dcurves = None
+    if curves is not None:
+        dcurves = _stage_rows(curves.assign(kind=curves["stage"]), "diagnostic")
+        dcurves = dcurves[dcurves["metric"] == "train/mimic_return"].drop(columns="kind")
+        dcurves = None if dcurves.empty else canonical_order(dcurves)
+    if dcurves is None:
+        missing.append("diagnostic stage: no training-return curves; Fig. 5(a) left empty")
+    for c in CONDITIONS:
+        if c not in set(diag_in["condition"]):
+            missing.append(f"diagnostic stage: no finished {c} run")
+    return [_figure_artifact(
+        "fig5_diagnostic", "Fig. 5 — ungated-prior diagnostic",
+        "(a) training return (includes the SDO bonus) and (b) deterministic return under the common "
+        "SDO-free evaluator for baseline, ungated prior and full SDO.",
+        (diag_in, dcurves), lambda: F.fig_diagnostic(diag_in, dcurves))]
 
-    # ---- formal: Fig. 6, Table 5, paired.json
+
+def _formal(runs: pd.DataFrame, missing: list[str], *, n_boot: int, seed: int,
+            alpha: float) -> tuple[list[_Artifact], dict]:
+    """The formal study: Fig. 6, Table 5 per metric of the family, and the paired statistics
+    (``paired.json``: ``available`` False with a reason where there are no pairs)."""
     formal = _check_stage(runs, "formal", missing)
+    artifacts: list[_Artifact] = []
     paired: dict | None = None
     if not formal.empty:
         formal_in = canonical_order(_coerce_seed(formal[["stage", "condition", "seed", "eval_return", "eval_episode_length"]]))
-        conds = set(formal_in["condition"])
-        for c in ("baseline", "sdo"):
-            if c not in conds:
-                missing.append(f"formal stage: no finished {c} run")
-        b_seeds = set(formal_in.loc[formal_in["condition"] == "baseline", "seed"])
-        t_seeds = set(formal_in.loc[formal_in["condition"] == "sdo", "seed"])
-        for s in sorted(b_seeds ^ t_seeds, key=str):
-            has = "baseline" if s in b_seeds else "sdo"
-            other = "sdo" if has == "baseline" else "baseline"
-            missing.append(f"formal stage: seed {s} has a finished {has} run but no finished {other} run (unpaired)")
-        if b_seeds & t_seeds:
+        _note_unpaired(formal_in, missing)
+        if set(formal_in.loc[formal_in["condition"] == "baseline", "seed"]) \
+                & set(formal_in.loc[formal_in["condition"] == "sdo", "seed"]):
             artifacts.append(_figure_artifact(
                 "fig6_paired", "Fig. 6 — paired formal results",
                 "(a) deterministic MimicReward return with the SDO bonus disabled, (b) episode length; a line "
@@ -532,46 +575,80 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
         paired = {"available": False, "reason": "no formal baseline/sdo pairs (see missing)"}
     else:
         paired["available"] = True
-    T.atomic_write_text(out / "paired.json", _dump_json(paired))
+    return artifacts, paired
 
-    # ---- training curves per stage
-    if curves is not None:
-        for stage, g in curves.groupby("stage", sort=True):
-            g = canonical_order(g.copy())
-            name = "curves_" + "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in str(stage))
-            artifacts.append(_figure_artifact(
-                name, f"Training curves — {stage}",
-                "Training metrics per condition, mean ± sd over seeds.", (g,),
-                lambda g=g, stage=stage: F.fig_training_curves(g, title=f"Training curves: {stage} (mean ± sd over seeds)")))
 
-    # ---- every control run against a zero-torque policy on the same starts (Sec. 4.4's evaluator)
-    if {"zero_action_return", "eval_return"} <= set(runs.columns):
-        try:
-            zt = T.table_zero_action(runs)
-        except ValueError as e:
-            missing.append(str(e))
-        else:
-            artifacts.append(_table_artifact(
-                "table_zero_action", "Policies vs a zero-torque policy",
-                "Mean deterministic return and episode length (common evaluator, β_eval = 0) of each stage's "
-                "finished runs per condition, next to a zero-torque policy from the same starts; the ratio is "
-                "mean(policy) / mean(zero torque).", zt))
+def _note_unpaired(formal_in: pd.DataFrame, missing: list[str]) -> None:
+    """A condition with no finished formal run, and each seed finished in one condition only."""
+    conds = set(formal_in["condition"])
+    for c in ("baseline", "sdo"):
+        if c not in conds:
+            missing.append(f"formal stage: no finished {c} run")
+    b_seeds = set(formal_in.loc[formal_in["condition"] == "baseline", "seed"])
+    t_seeds = set(formal_in.loc[formal_in["condition"] == "sdo", "seed"])
+    for s in sorted(b_seeds ^ t_seeds, key=str):
+        has = "baseline" if s in b_seeds else "sdo"
+        other = "sdo" if has == "baseline" else "baseline"
+        missing.append(f"formal stage: seed {s} has a finished {has} run but no finished {other} run (unpaired)")
 
-    # ---- Tables 3 and 4
+
+def _training_curves(curves: pd.DataFrame | None) -> list[_Artifact]:
+    """One training-curve figure per stage."""
+    out = []
+    if curves is None:
+        return out
+    for stage, g in curves.groupby("stage", sort=True):
+        g = canonical_order(g.copy())
+        name = "curves_" + "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in str(stage))
+        out.append(_figure_artifact(
+            name, f"Training curves — {stage}",
+            "Training metrics per condition, mean ± sd over seeds.", (g,),
+            lambda g=g, stage=stage: F.fig_training_curves(g, title=f"Training curves: {stage} (mean ± sd over seeds)")))
+    return out
+
+
+def _table_zero_action(runs: pd.DataFrame, missing: list[str]) -> list[_Artifact]:
+    """Every control run against a zero-torque policy on the same starts (Sec. 4.4's evaluator)."""
+    if not {"zero_action_return", "eval_return"} <= set(runs.columns):
+        return []
+    try:
+        zt = T.table_zero_action(runs)
+    except ValueError as e:
+        missing.append(str(e))
+        return []
+    return [_table_artifact(
+        "table_zero_action", "Policies vs a zero-torque policy",
+        "Mean deterministic return and episode length (common evaluator, β_eval = 0) of each stage's "
+        "finished runs per condition, next to a zero-torque policy from the same starts; the ratio is "
+        "mean(policy) / mean(zero torque).", zt)]
+
+
+def _table3_roles(tables: StudyTables, missing: list[str]) -> list[_Artifact]:
+    """Table 3: the data roles."""
     if tables.roles is None or len(tables.roles) == 0:
         missing.append("roles: no data-role summary recorded; Table 3 not built")
-    else:
-        try:
-            artifacts.append(_table_artifact("table3_roles", "Table 3 — data roles", "", T.table3_roles(tables.roles)))
-        except ValueError as e:
-            missing.append(str(e))
+        return []
+    try:
+        return [_table_artifact("table3_roles", "Table 3 — data roles", "", T.table3_roles(tables.roles))]
+    except ValueError as e:
+        missing.append(str(e))
+        return []
+
+
+def _table4_settings(tables: StudyTables, missing: list[str]) -> list[_Artifact]:
+    """Table 4: the PPO and SDO settings as run."""
     if not tables.settings:
         missing.append("settings: no PPO/SDO settings recorded; Table 4 not built")
-    else:
-        artifacts.append(_table_artifact("table4_settings", "Table 4 — PPO and SDO settings as run", "",
-                                         T.table4_settings(tables.settings)))
+        return []
+    return [_table_artifact("table4_settings", "Table 4 — PPO and SDO settings as run", "",
+                            T.table4_settings(tables.settings))]
 
-    # ---- build what is stale
+
+def _build_stale(artifacts: list[_Artifact], out: Path, force: bool, missing: list[str], study: str,
+                 provenance: dict) -> tuple[dict[str, list[str]], list[str], list[str]]:
+    """Build the artifacts whose inputs or code changed since the manifest (all with ``force``), remove
+    the outputs of artifacts that can no longer be built, and write the manifest. Returns (files per
+    artifact, built, skipped); an artifact that fails to build is noted in ``missing``."""
     manifest_path = out / "manifest.json"
     old = _load_manifest(manifest_path).get("artifacts", {})
     cv = code_version()
@@ -612,17 +689,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
         "missing": missing,
     }
     T.atomic_write_text(manifest_path, _dump_json(manifest))
-
-    from analysis.headline import build_headline
-
-    head = build_headline(tables, study, paired)
-    T.atomic_write_text(out / "headline.txt", head.text())
-    if tables.stages is not None and len(tables.stages):
-        T.atomic_write_text(out / "stages.csv", tables.stages.to_csv(index=False))
-    index = out / "index.html"
-    T.atomic_write_text(index, _render_index(study, artifacts, files, missing, paired, provenance, runs, head))
-    return ReportResult(out_dir=out, index_html=index, built=built, skipped=skipped, missing=missing,
-                        files=files, paired=paired, headline=head)
+    return files, built, skipped
 
 
 # ------------------------------------------------------------------------------------------- HTML
