@@ -7,7 +7,6 @@ inspect its Axes and save it with :func:`save_figure`.
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Sequence
@@ -18,6 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
+from sdo.io import FILE_MODE, atomic_write
 from sdo.study import CONDITIONS, SWEPT, SWEPT_SYMBOLS
 
 __all__ = [
@@ -419,23 +419,14 @@ def fig_training_curves(curves: pd.DataFrame, *, title: str = "Training curves (
 # ------------------------------------------------------------------------------------------ saving
 def save_figure(fig: Figure, path_stem: str | os.PathLike, formats: Sequence[str] = ("png", "pdf"),
                 dpi: int = 150) -> list[Path]:
-    """Save ``fig`` as ``<stem>.<fmt>`` for each format, atomically (temp file + os.replace)."""
+    """Save ``fig`` as ``<stem>.<fmt>`` for each format, atomically (``sdo.io.atomic_write``)."""
     stem = Path(path_stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
     out = []
     for fmt in formats:
         target = stem.with_suffix("." + fmt)
-        fd, tmp = tempfile.mkstemp(prefix="." + target.name + ".", suffix="." + fmt, dir=target.parent)
-        os.close(fd)
-        try:
-            fig.savefig(tmp, format=fmt, dpi=dpi, metadata={"CreationDate": None} if fmt == "pdf" else None)
-            from analysis.tables import FILE_MODE
-
-            os.chmod(tmp, FILE_MODE)
-            os.replace(tmp, target)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        meta = {"CreationDate": None} if fmt == "pdf" else None
+        atomic_write(target, lambda f, fmt=fmt, meta=meta: fig.savefig(f, format=fmt, dpi=dpi, metadata=meta),
+                     mode=FILE_MODE, suffix="." + fmt)
         out.append(target)
     return out

@@ -125,7 +125,8 @@ def measure_ours(args) -> dict:
 
     from sdo.config import PPOConfig, SDOConfig
     from sdo.control.env import SDOParams
-    from sdo.control.ppo import make_train, train_many
+    from sdo.control.ppo import make_train
+    from sdo.control.train_loop import train_many
 
     env, env_cfg, source = build_setup(args)
     hidden = [16, 16] if args.tiny else [512, 256]

@@ -113,8 +113,8 @@ def main(argv=None) -> dict:
     @jax.jit
     def replay(q, v):
         def one(qi, vi, t):
-            d = env.refresh(env._data0.replace(qpos=qi, qvel=vi))
-            r, _ = mimic_reward(cfg.mimic, env.sim_state(d), env._ref_state(p, jnp.int32(0), t), env.pos_idx,
+            d = env.refresh(env.data0.replace(qpos=qi, qvel=vi))
+            r, _ = mimic_reward(cfg.mimic, env.sim_state(d), env.ref_state(p, jnp.int32(0), t), env.pos_idx,
                                 env.quat_idx, jnp.zeros(env.action_size))
             return r
         return jax.vmap(one)(q, v, jnp.arange(q.shape[0]))

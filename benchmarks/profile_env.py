@@ -176,7 +176,8 @@ def worker(args) -> dict:
             out["mimic_reward_mean"] = float(jnp.mean(y.metrics["mimic"]))
         out["k"] = K
     else:
-        from sdo.control.ppo import make_train, train_many
+        from sdo.control.ppo import make_train
+        from sdo.control.train_loop import train_many
 
         n = int(extra.get("n_runs", 1))
         steps = 200 if args.scale == 1 else 8

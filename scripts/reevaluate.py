@@ -102,7 +102,7 @@ def main(argv=None) -> dict:
     from analysis.stats import compare_family
     from sdo.config import EvalConfig
     from sdo.control.evaluate import evaluate
-    from sdo.control.ppo import load_policy
+    from sdo.control.checkpoint import load_policy
     from sdo.data.dataset import DatasetError, MotionDataset
     from sdo.orchestrate.context import RunFailed
     from sdo.orchestrate.spec import typed_run_config

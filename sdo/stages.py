@@ -351,8 +351,9 @@ def _control_group(ctxs: list[RunContext]) -> list:
 
     from sdo.control.env import SDOParams
     from sdo.control.evaluate import evaluate
-    from sdo.control.ppo import (policy_from_runner, restore_runner, restore_runners, serialize_policy,
-                                  serialize_runner, train_many)
+    from sdo.control.checkpoint import (policy_from_runner, restore_runner, restore_runners, serialize_policy,
+                                        serialize_runner)
+    from sdo.control.train_loop import train_many
 
     t_start = time.perf_counter()
     c0 = ctxs[0]
@@ -446,7 +447,7 @@ def _control_group(ctxs: list[RunContext]) -> list:
 
 
 def _rollout_pictures(ctxs, res, env, ppo, results) -> None:
-    from sdo.control.ppo import policy_from_runner
+    from sdo.control.checkpoint import policy_from_runner
     from sdo.control.rollout_plot import plot_rollout, rollout
 
     first_seed = min(c.seed for c in ctxs)

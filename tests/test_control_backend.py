@@ -145,7 +145,9 @@ def test_warp_env_matches_jax_first_steps_and_trains():
     from bench_ppo import synthetic_prior  # noqa: PLC0415
     from sdo.config import PPOConfig, SDOConfig
     from sdo.control.env import ImitationEnv, SDOParams, reference_from_trajectory
-    from sdo.control.ppo import make_train, restore_runners, serialize_runner, train_many
+    from sdo.control.checkpoint import restore_runners, serialize_runner
+    from sdo.control.ppo import make_train
+    from sdo.control.train_loop import train_many
     from sdo.data.dataset import MotionDataset
 
     ds = MotionDataset.load(DATASET)

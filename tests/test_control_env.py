@@ -58,9 +58,9 @@ def test_mimic_reward_of_replayed_reference_is_maximal(env):
     refresh = jax.jit(env.refresh)
     best = max_mimic_reward(env.cfg.mimic)
     for tr, t in [(0, 0), (0, 57), (1, 33)]:
-        d = env._data0.replace(qpos=p.ref_qpos[tr, t], qvel=p.ref_qvel[tr, t])
+        d = env.data0.replace(qpos=p.ref_qpos[tr, t], qvel=p.ref_qvel[tr, t])
         sim = env.sim_state(refresh(d))
-        ref = env._ref_state(p, tr, t)
+        ref = env.ref_state(p, tr, t)
         r, terms = mimic_reward(env.cfg.mimic, sim, ref, env.pos_idx, env.quat_idx, jnp.zeros(4))
         assert abs(float(r) - best) < 2e-3, (tr, t, float(r), {k: float(v) for k, v in terms.items()})
         # a perturbed hinge, velocity or out-of-bounds action all score strictly less
@@ -80,9 +80,9 @@ def test_mimic_terms_are_the_weighted_distances_and_sum_to_the_reward(env):
     cfg = MimicConfig(sites=list(env.cfg.mimic.sites), w_qpos=0.7, w_qvel=0.05, w_rpos=0.2, w_rquat=0.3, w_rvel=0.15,
                       k_qpos=3.0, k_qvel=0.2, k_rpos=50.0, k_rquat=4.0, k_rvel=0.3, action_penalty=0.02)
     action = jnp.array([1.5, -0.2, -3.0, 0.9])
-    sim = env._ref_state(p, 0, 40)
+    sim = env.ref_state(p, 0, 40)
     sim = sim._replace(qpos=sim.qpos.at[8].add(0.3), qvel=sim.qvel.at[7].add(0.5))
-    ref = env._ref_state(p, 0, 41)
+    ref = env.ref_state(p, 0, 41)
     r, terms = mimic_reward(cfg, sim, ref, env.pos_idx, env.quat_idx, action)
     assert tuple(terms) == MIMIC_TERMS
     d = mimic_distances(sim, ref, env.pos_idx, env.quat_idx)
@@ -122,7 +122,7 @@ def test_step_metrics_carry_the_reward_terms(env, fns):
 
 def test_mimic_nan_and_clip(env):
     p = env.params
-    ref = env._ref_state(p, 0, 5)
+    ref = env.ref_state(p, 0, 5)
     bad = ref._replace(qpos=ref.qpos.at[0].set(jnp.nan))
     r, _ = mimic_reward(env.cfg.mimic, bad, ref, env.pos_idx, env.quat_idx, jnp.zeros(4))
     assert float(r) == 0.0

@@ -31,9 +31,9 @@ def test_env_on_real_humanoid():
     assert env.observation_size == 2 * 33 + 2 * 34 + 2 and env.action_size == m.nu
     # the kinematically replayed reference scores MimicReward's maximum through the MJX path
     p = env.params
-    d = env._data0.replace(qpos=p.ref_qpos[0, 17], qvel=p.ref_qvel[0, 17])
+    d = env.data0.replace(qpos=p.ref_qpos[0, 17], qvel=p.ref_qvel[0, 17])
     sim = env.sim_state(jax.jit(env.refresh)(d))
-    r, _ = mimic_reward(env.cfg.mimic, sim, env._ref_state(p, 0, 17), env.pos_idx, env.quat_idx, jnp.zeros(m.nu))
+    r, _ = mimic_reward(env.cfg.mimic, sim, env.ref_state(p, 0, 17), env.pos_idx, env.quat_idx, jnp.zeros(m.nu))
     assert abs(float(r) - max_mimic_reward(env.cfg.mimic)) < 5e-3
     s = env.reset(jax.random.PRNGKey(0))
     step = jax.jit(env.step)

@@ -19,8 +19,10 @@ from sdo.config import EnvConfig, MimicConfig, PPOConfig, SDOConfig  # noqa: E40
 from sdo.control.env import ImitationEnv, SDOParams, kinematic_reference  # noqa: E402
 from sdo.prior.types import Prior  # noqa: E402
 from sdo.control.evaluate import evaluate  # noqa: E402
-from sdo.control.ppo import (_derived, load_policy, make_train, policy_from_runner, restore_runner,  # noqa: E402
-                             serialize_policy, serialize_runner, train_many)
+from sdo.control.checkpoint import (is_derived, load_policy, policy_from_runner, restore_runner,  # noqa: E402
+                                    serialize_policy, serialize_runner)
+from sdo.control.ppo import make_train  # noqa: E402
+from sdo.control.train_loop import train_many  # noqa: E402
 from sdo.control.rollout_plot import plot_rollout, rollout  # noqa: E402
 
 CHUNK = 5
@@ -148,10 +150,10 @@ def test_checkpoint_resume_is_bit_identical(setup, sdo_run):
     restored = restore_runner(template, saved[CHUNK])
     # the first chunk equals a separate 5-update run in everything a checkpoint keeps (derived physics
     # fields are left out and restored as zeros; the next step recomputes them)
-    kept = [(p, x) for p, x in jax.tree_util.tree_flatten_with_path(restored)[0] if not _derived(p)]
-    ref = [x for p, x in jax.tree_util.tree_flatten_with_path(sdo_run.runner)[0] if not _derived(p)]
+    kept = [(p, x) for p, x in jax.tree_util.tree_flatten_with_path(restored)[0] if not is_derived(p)]
+    ref = [x for p, x in jax.tree_util.tree_flatten_with_path(sdo_run.runner)[0] if not is_derived(p)]
     assert len(kept) == len(ref) and all(np.array_equal(np.asarray(a), np.asarray(b)) for (_, a), b in zip(kept, ref))
-    assert any(_derived(p) for p, _ in jax.tree_util.tree_flatten_with_path(restored)[0])
+    assert any(is_derived(p) for p, _ in jax.tree_util.tree_flatten_with_path(restored)[0])
     full_bytes = sum(np.asarray(x).nbytes for x in jax.tree_util.tree_leaves(sdo_run.runner))
     assert len(saved[CHUNK]) < 0.5 * full_bytes  # the derived fields are most of an env state
     resumed = _train(setup, "prior", [FORMAL, UNGATED], [K0, K1], n=2 * CHUNK, runner=restored)

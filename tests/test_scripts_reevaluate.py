@@ -22,7 +22,8 @@ from control_fixtures import SITES, ramp_qpos, tiny_layout, tiny_xml  # noqa: E4
 import reevaluate  # noqa: E402
 from sdo.config import EnvConfig, EvalConfig, MimicConfig, PPOConfig, SDOConfig  # noqa: E402
 from sdo.control.env import ImitationEnv, kinematic_reference  # noqa: E402
-from sdo.control.ppo import make_train, serialize_policy  # noqa: E402
+from sdo.control.checkpoint import serialize_policy  # noqa: E402
+from sdo.control.ppo import make_train  # noqa: E402
 from sdo.data.dataset import Layout, MotionDataset, Trajectory  # noqa: E402
 from sdo.prior.build import layout_fingerprint, save_prior  # noqa: E402
 from sdo.prior.types import Prior  # noqa: E402

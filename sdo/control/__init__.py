@@ -3,8 +3,10 @@
 - ``sdo.control.env``:  ``ImitationEnv``, ``SDOParams``, ``ReferenceArrays``, ``EnvParams``,
   ``kinematic_reference``
 - ``sdo.control.mimic``: ``mimic_reward``, ``max_mimic_reward``
-- ``sdo.control.ppo``:  ``make_train``, ``train_many``, ``serialize_runner``, ``restore_runner``,
-  ``policy_from_runner``
+- ``sdo.control.ppo``:  ``make_train`` / ``Trainer`` (init, rollout, learn, update: one jittable PPO update)
+- ``sdo.control.train_loop``: ``train_many`` (N vmapped runs in checkpointed chunks, failures)
+- ``sdo.control.checkpoint``: ``serialize_runner``, ``restore_runner(s)``, ``serialize_policy``,
+  ``load_policy``, ``policy_from_runner``
 - ``sdo.control.evaluate``: ``evaluate``;  ``sdo.control.rollout_plot``: ``rollout``, ``plot_rollout``
 
 Submodules are imported on use (they pull in jax and mujoco).

@@ -235,11 +235,11 @@ class ImitationEnv:
             # Warp's per-world overflow printing off (it costs up to half the rate); overflow is read
             # from data._impl.overflow instead (the "overflow" metric)
             self.model = model.tree_replace({"opt._impl.warn_overflow": 0})
-            self._data0 = mjx.make_data(mj, impl="warp", naconmax=self.buffers["naconmax"],
+            self.data0 = mjx.make_data(mj, impl="warp", naconmax=self.buffers["naconmax"],
                                         njmax=self.buffers["njmax"])
         else:
             self.model = mjx.put_model(mj)
-            self._data0 = mjx.make_data(self.model)
+            self.data0 = mjx.make_data(self.model)
         self.pos_idx = np.asarray(layout.pos_idx, dtype=np.int64)
         self.quat_idx = np.asarray(layout.quat_blocks, dtype=np.int64).reshape(-1, 4)
         if self.quat_idx.shape[0] == 0 or not np.array_equal(self.quat_idx[0], [3, 4, 5, 6]):
@@ -350,7 +350,7 @@ class ImitationEnv:
         obs = jnp.concatenate([qpos[2:], qvel, rq[2:], rv, rq[:2] - qpos[:2]])
         return obs.astype(jnp.float32)
 
-    def _ref_state(self, p: EnvParams, traj, t) -> MimicState:
+    def ref_state(self, p: EnvParams, traj, t) -> MimicState:
         return MimicState(p.ref_qpos[traj, t], p.ref_qvel[traj, t], p.ref_site_xpos[traj, t],
                           p.ref_site_xmat[traj, t], p.ref_site_cvel[traj, t])
 
@@ -392,7 +392,7 @@ class ImitationEnv:
         t = jnp.asarray(t, jnp.int32)
         qpos = p.ref_qpos[traj, t]
         qvel = p.ref_qvel[traj, t]
-        data = self._data0.replace(qpos=qpos, qvel=qvel)
+        data = self.data0.replace(qpos=qpos, qvel=qvel)
         obs = self._obs(qpos, qvel, p, traj, t)
         z = jnp.float32(0.0)
         info = dict(traj=traj, t=t, step=jnp.int32(0), rng=rng, ep_mimic=z, ep_sdo=z, ep_length=jnp.int32(0),
@@ -437,7 +437,7 @@ class ImitationEnv:
         finite = jnp.all(jnp.isfinite(qpos)) & jnp.all(jnp.isfinite(qvel))
 
         sim = self.sim_state(data)
-        ref = self._ref_state(p, traj, t1)
+        ref = self.ref_state(p, traj, t1)
         r_mimic, terms = mimic_reward(cfg.mimic, sim, ref, self.pos_idx, self.quat_idx, action)
         r_mimic = jnp.where(finite, r_mimic, 0.0)
         terms = {f"reward_{k}": jnp.where(finite, v, 0.0).astype(jnp.float32) for k, v in terms.items()}

@@ -17,7 +17,7 @@ differs, and is handled here so that ``sdo.control.env`` reads the same fields o
   was wrong (buffers); the solver's "iteration limit reached" bits are expected at 4 iterations and
   are not failures. Warp's own per-world printing of overflows is switched off (it halves the rate
   when every world prints "iterations limit reached"); the env reports overflow as a metric and PPO
-  fails the run (``sdo.control.ppo.train_many``).
+  fails the run (``sdo.control.train_loop.train_many``).
 - **Velocity kinematics.** MJX's ``com_vel`` exists only for the JAX implementation; on Warp the
   body velocities the reward needs are summed from ``cdof`` and ``qvel`` along the kinematic tree
   (:func:`ancestor_dof_matrix`), the same quantity (checked against ``mjx.com_vel`` in the tests).

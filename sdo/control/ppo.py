@@ -36,17 +36,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import serialization
 
 from sdo.config import PPOConfig
 from sdo.control.env import REWARD_TERM_KEYS, EnvParams, ImitationEnv, SDOParams
 
-__all__ = [
-    "RunningStats", "RunnerState", "make_train", "train_many", "TrainResult", "serialize_runner",
-    "restore_runner", "restore_runners", "serialize_policy", "load_policy", "policy_from_runner", "actor_mean", "normalize_obs", "NAN_FAILURE_FRACTION",
-]
-
-NAN_FAILURE_FRACTION = 0.5  # a run fails when more than this fraction of its episodes ended in NaN physics
+__all__ = ["RunningStats", "RunnerState", "Trainer", "make_train", "actor_mean", "normalize_obs"]
 
 
 class RunningStats(NamedTuple):
@@ -140,7 +134,7 @@ _REWARD_METRICS = tuple((k[len("reward_"):], k) for k in REWARD_TERM_KEYS) + (
 class Trainer:
     cfg: PPOConfig
     env: ImitationEnv
-    _chunks: dict = field(default_factory=dict)
+    programs: dict = field(default_factory=dict)  # compiled programs by (kind, updates, batched)
 
     # ------------------------------------------------------------------ init
     def init(self, rng, env_params: EnvParams | None = None, *, with_env: bool = True) -> RunnerState:
@@ -314,16 +308,16 @@ class Trainer:
 
     def compiled_chunk(self, n_updates: int, batched: bool):
         key = (n_updates, batched)
-        if key not in self._chunks:
+        if key not in self.programs:
             f = self.chunk(n_updates)
             if batched:
                 f = jax.vmap(f, in_axes=(0, 0, None))
-            self._chunks[key] = jax.jit(f)
-        return self._chunks[key]
+            self.programs[key] = jax.jit(f)
+        return self.programs[key]
 
     def compiled_init(self, batched: bool):
         key = ("init", batched)
-        if key not in self._chunks:
+        if key not in self.programs:
             # lax.map, not vmap: a vmapped orthogonal init batches QR (LAPACK geqrf), which deadlocks
             # XLA's CPU thread pool on 2 cores (jax 0.10.2); mapping runs one init per run, the same
             # numbers as an unbatched init
@@ -336,224 +330,10 @@ class Trainer:
                     base = jax.lax.map(lambda k: self.init(k, p, with_env=False), rngs)
                     k_env = jax.vmap(lambda k: jax.random.split(k, 4)[3])(rngs)
                     return base._replace(env_state=jax.vmap(self._reset_envs, in_axes=(0, None))(k_env, p))
-            self._chunks[key] = jax.jit(f)
-        return self._chunks[key]
+            self.programs[key] = jax.jit(f)
+        return self.programs[key]
 
 
 def make_train(cfg: PPOConfig, env: ImitationEnv) -> Trainer:
     """The PPO program for ``env`` under ``cfg``. See the module docstring."""
     return Trainer(cfg, env)
-
-
-# --------------------------------------------------------------------------------- checkpoints
-# Fields of mjx.Data that the next ``mjx.step`` reads (integration state and inputs); every other field
-# (kinematics, inertia, contacts, constraint arrays: ~97 % of the env state's bytes) is recomputed by
-# that step from these before anything reads it, so checkpoints leave them out and a restore fills
-# zeros -- the resumed run is bit-identical (tests/test_control_ppo.py checks it).
-_DATA_KEEP = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state", "ctrl",
-              "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos", "mocap_quat", "userdata")
-
-
-def _derived(path) -> bool:
-    """True for a leaf of ``env_state.data`` that is not in ``_DATA_KEEP``."""
-    names = [getattr(k, "name", getattr(k, "key", None)) for k in path]
-    if "env_state" not in names or "data" not in names:
-        return False
-    i = names.index("data")
-    return i + 1 < len(names) and names[i + 1] not in _DATA_KEEP
-
-
-def serialize_runner(runner: RunnerState, index: int | None = None) -> bytes:
-    """The runner pytree (params, optimiser, normalisers, env states, rng, update) as bytes, without
-    the env states' derived physics fields (see ``_DATA_KEEP``); ``index`` picks run ``index`` of a
-    batched runner (only the kept leaves are sliced: on Warp some derived leaves have no run axis)."""
-    flat = jax.tree_util.tree_flatten_with_path(runner)[0]
-    pick = (lambda x: x) if index is None else (lambda x: x[index])
-    return serialization.msgpack_serialize(
-        {str(i): np.asarray(pick(x)) for i, (path, x) in enumerate(flat) if not _derived(path)})
-
-
-def restore_runners(fresh: RunnerState, blobs: Sequence[bytes]) -> RunnerState:
-    """A batched runner from one :func:`serialize_runner` blob per run: the kept leaves are stacked
-    from the blobs, the derived physics fields are taken from ``fresh`` (a batched init of the same
-    runs). This is how a Warp group resumes: Warp's derived fields include bookkeeping (awake counts)
-    that must not be zero, and fields shared by all worlds that have no run axis. Raises ValueError
-    on a structure, shape or dtype mismatch."""
-    flat, treedef = jax.tree_util.tree_flatten_with_path(fresh)
-    expect = sum(not _derived(path) for path, _ in flat)
-    ds = [serialization.msgpack_restore(b) for b in blobs]
-    for k, d in enumerate(ds):
-        if len(d) != expect:
-            raise ValueError(f"restore_runners: checkpoint {k} has {len(d)} leaves, expected {expect}")
-    out = []
-    for i, (path, t) in enumerate(flat):
-        if _derived(path):
-            out.append(t)
-            continue
-        xs = []
-        for k, d in enumerate(ds):
-            if str(i) not in d:
-                raise ValueError(f"restore_runners: checkpoint {k}: leaf {i} ({jax.tree_util.keystr(path)}) missing")
-            xs.append(np.asarray(d[str(i)]))
-        x = np.stack(xs)
-        if x.shape != tuple(t.shape) or x.dtype != np.dtype(t.dtype):
-            raise ValueError(f"restore_runners: leaf {i} ({jax.tree_util.keystr(path)}) is {x.shape}/{x.dtype}, "
-                             f"expected {tuple(t.shape)}/{np.dtype(t.dtype)}")
-        out.append(jnp.asarray(x))
-    return jax.tree_util.tree_unflatten(treedef, out)
-
-
-def restore_runner(template: Any, data: bytes) -> RunnerState:
-    """Inverse of :func:`serialize_runner`; ``template`` is any pytree of the same structure (e.g.
-    ``jax.eval_shape`` of the init). Derived physics fields come back as zeros (recomputed by the next
-    step; for a Warp group use :func:`restore_runners`). Raises ValueError on a structure, shape or
-    dtype mismatch."""
-    flat, treedef = jax.tree_util.tree_flatten_with_path(template)
-    d = serialization.msgpack_restore(data)
-    expect = sum(not _derived(path) for path, _ in flat)
-    if len(d) != expect:
-        raise ValueError(f"restore_runner: checkpoint has {len(d)} leaves, expected {expect}")
-    out = []
-    for i, (path, t) in enumerate(flat):
-        if _derived(path):
-            out.append(jnp.zeros(t.shape, t.dtype))
-            continue
-        if str(i) not in d:
-            raise ValueError(f"restore_runner: leaf {i} ({jax.tree_util.keystr(path)}) missing")
-        x = np.asarray(d[str(i)])
-        if x.shape != tuple(t.shape) or x.dtype != np.dtype(t.dtype):
-            raise ValueError(f"restore_runner: leaf {i} is {x.shape}/{x.dtype}, "
-                             f"expected {tuple(t.shape)}/{np.dtype(t.dtype)}")
-        out.append(jnp.asarray(x))
-    return jax.tree_util.tree_unflatten(treedef, out)
-
-
-POLICY_FORMAT = "sdo.policy/1"
-
-
-def serialize_policy(actor_params, obs_stats: RunningStats, cfg: PPOConfig) -> bytes:
-    """What the evaluator needs of a trained run: actor parameters, frozen observation statistics and
-    the network settings (a few MB, unlike the whole runner)."""
-    tree = {"format": POLICY_FORMAT, "hidden": list(cfg.hidden), "activation": cfg.activation,
-            "normalize_obs": bool(cfg.normalize_obs),
-            "actor": jax.tree.map(np.asarray, actor_params),
-            "obs_stats": {"mean": np.asarray(obs_stats.mean), "var": np.asarray(obs_stats.var),
-                          "count": np.asarray(obs_stats.count)}}
-    return serialization.msgpack_serialize(tree)
-
-
-def load_policy(data: bytes, where: str = "policy") -> tuple[Any, RunningStats, dict]:
-    """Inverse of :func:`serialize_policy`: (actor params, obs stats, settings); ValueError if unreadable."""
-    try:
-        tree = serialization.msgpack_restore(data)
-        fmt = tree["format"]
-    except Exception as e:  # noqa: BLE001
-        raise ValueError(f"{where}: not a readable policy file ({type(e).__name__}: {e})") from None
-    if fmt != POLICY_FORMAT:
-        raise ValueError(f"{where}: format {fmt!r}, expected {POLICY_FORMAT!r}")
-    layers = tree["actor"]
-    layers = [layers[k] for k in sorted(layers, key=int)] if isinstance(layers, dict) else list(layers)
-    actor = [{"w": jnp.asarray(la["w"]), "b": jnp.asarray(la["b"])} for la in layers]
-    st = tree["obs_stats"]
-    stats = RunningStats(jnp.asarray(st["mean"]), jnp.asarray(st["var"]), jnp.asarray(st["count"]))
-    return actor, stats, {"hidden": list(tree["hidden"]), "activation": tree["activation"],
-                          "normalize_obs": bool(tree["normalize_obs"])}
-
-
-def policy_from_runner(runner: RunnerState, index: int | None = None) -> tuple[Any, RunningStats]:
-    """(actor params, frozen observation statistics) of a (possibly batched) runner."""
-    actor, stats = runner.params["actor"], runner.obs_stats
-    if index is not None:
-        actor, stats = jax.tree.map(lambda x: x[index], (actor, stats))
-    return actor, stats
-
-
-# --------------------------------------------------------------------------------- outer loop
-@dataclass
-class TrainResult:
-    runner: RunnerState  # batched over runs (leading axis N)
-    metrics: list[list[dict]]  # per run, per update
-    failures: list[str | None]  # per run: None or the reason it failed
-    compile_s: float  # ahead-of-time compile time of the chunk program(s) in this call
-    sps: float  # aggregate env steps/s over all runs (execution only)
-
-
-def _finite_tree(tree) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(x), axis=tuple(range(1, x.ndim))) for x in jax.tree_util.tree_leaves(tree)]
-    return jnp.all(jnp.stack(leaves), axis=0)
-
-
-def train_many(cfg: PPOConfig, env: ImitationEnv, rngs: jax.Array, sdo: SDOParams,
-               env_params: EnvParams | None = None, *, num_updates: int | None = None,
-               runner: RunnerState | None = None, trainer: Trainer | None = None,
-               checkpoint_fn: Callable[[int, RunnerState], None] | None = None,
-               metrics_fn: Callable[[int, int, dict], None] | None = None) -> TrainResult:
-    """N runs in one vmapped program: ``rngs`` (N keys) and ``sdo`` (leaves of shape (N,)).
-
-    Runs ``num_updates`` (default ``cfg.num_updates``) updates in jitted chunks of
-    ``cfg.checkpoint_every``; ``checkpoint_fn(update, runner)`` after each chunk, ``metrics_fn(run,
-    update, metrics)`` per run and update. ``runner`` resumes from a restored state (its ``update``
-    counter says where). A run whose parameters become non-finite, or whose episodes end in NaN physics
-    more often than ``NAN_FAILURE_FRACTION``, is reported in ``failures`` (it does not raise: the
-    caller turns a reason into ``RunFailed``). If every run failed the loop stops early.
-    """
-    trainer = trainer or make_train(cfg, env)
-    p = env.params if env_params is None else env_params
-    n_runs = int(np.shape(sdo.beta)[0])
-    if rngs.shape[0] != n_runs:
-        raise ValueError(f"train_many: {rngs.shape[0]} rngs for {n_runs} SDO parameter sets")
-    total = cfg.num_updates if num_updates is None else int(num_updates)
-    if runner is None:
-        runner = trainer.compiled_init(True)(rngs, p)
-    done_updates = int(np.asarray(runner.update).reshape(-1)[0])
-    metrics: list[list[dict]] = [[] for _ in range(n_runs)]
-    failures: list[str | None] = [None] * n_runs
-    episodes = np.zeros(n_runs)
-    nan_eps = np.zeros(n_runs)
-    compile_s = 0.0
-    steps_timed, time_timed = 0, 0.0
-    while done_updates < total:
-        n = min(cfg.checkpoint_every, total - done_updates)
-        key = ("aot", n, n_runs)
-        if key not in trainer._chunks:  # ahead-of-time compile, so that compile time is measured apart
-            t0 = time.perf_counter()
-            trainer._chunks[key] = trainer.compiled_chunk(n, True).lower(runner, sdo, p).compile()
-            compile_s += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        runner, m = trainer._chunks[key](runner, sdo, p)
-        m = jax.device_get(m)
-        dt = time.perf_counter() - t0
-        steps = n_runs * n * cfg.num_envs * cfg.num_steps
-        steps_timed += steps
-        time_timed += dt
-        sps = steps / dt
-        finite = np.asarray(_finite_tree(runner.params))
-        for i in range(n_runs):
-            for u in range(n):
-                row = {k: float(v[i, u]) for k, v in m.items()}
-                row["train/sps"] = sps
-                row["train/update"] = done_updates + u + 1
-                row["train/env_steps"] = (done_updates + u + 1) * cfg.num_envs * cfg.num_steps
-                metrics[i].append(row)
-                if metrics_fn is not None:
-                    metrics_fn(i, done_updates + u + 1, row)
-            episodes[i] += float(np.sum(m["train/episodes"][i]))
-            nan_eps[i] += float(np.sum(m["train/nan_count"][i]))  # a NaN step always ends its episode
-            if failures[i] is None and not finite[i]:
-                failures[i] = f"non-finite policy/critic parameters by update {done_updates + n}"
-            if failures[i] is None and float(np.sum(m["train/overflow_count"][i])) > 0:
-                b = env.buffers or {}
-                failures[i] = (f"Warp contact/constraint buffers overflowed by update {done_updates + n} "
-                               f"(naconmax={b.get('naconmax')}, njmax={b.get('njmax')}; "
-                               f"sdo/control/physics.py warp_buffer_sizes)")
-        done_updates += n
-        if checkpoint_fn is not None:
-            checkpoint_fn(done_updates, runner)
-        if all(fl is not None for fl in failures):
-            break
-    for i in range(n_runs):
-        if failures[i] is None and episodes[i] > 0 and nan_eps[i] / episodes[i] > NAN_FAILURE_FRACTION:
-            failures[i] = (f"physics went non-finite in {int(nan_eps[i])} of {int(episodes[i])} episodes "
-                           f"(> {NAN_FAILURE_FRACTION:.0%})")
-    agg = steps_timed / time_timed if time_timed > 0 else float("nan")
-    return TrainResult(runner, metrics, failures, compile_s, agg)

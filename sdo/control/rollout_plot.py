@@ -1,8 +1,6 @@
 """A deterministic rollout plotted beside its reference (PNG for a person to look at)."""
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sdo.config import PPOConfig
+from sdo.io import atomic_write
 from sdo.control.env import EnvParams, ImitationEnv, SDOParams
 from sdo.control.ppo import RunningStats, actor_mean, normalize_obs
 
@@ -78,15 +77,7 @@ def plot_rollout(ro: dict, path: str | Path, joint_names: tuple[str, ...] = (), 
     np.atleast_1d(axes)[0].set_title(f"{title} ({len(q)} steps)", fontsize=9)
     np.atleast_1d(axes)[-1].set_xlabel("time [s]")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=90)
-        os.replace(tmp, path)
+        return atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=90), suffix=".png")
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
