@@ -1,5 +1,6 @@
 """ImitationEnv + MimicReward on a tiny humanoid-like model (CPU, tiny sizes)."""
 import sys
+from types import SimpleNamespace
 from pathlib import Path
 
 import jax
@@ -12,7 +13,7 @@ from control_fixtures import SITES, TINY_XML, tiny_layout, tiny_model, tiny_qpos
 
 from sdo.config import EnvConfig, MimicConfig  # noqa: E402
 from sdo.control.env import REWARD_TERM_KEYS, ImitationEnv, SDOParams, kinematic_reference  # noqa: E402
-from sdo.prior.types import Prior  # noqa: E402
+from sdo.prior.types import Prior, as_prior  # noqa: E402
 from sdo.control.mimic import (MIMIC_TERMS, max_mimic_reward, mimic_distances, mimic_reward,  # noqa: E402
                               mimic_terms)
 
@@ -211,11 +212,39 @@ def test_bad_inputs_raise(env):
     ref = kinematic_reference(m, tiny_qpos(50), 0.01, SITES)
     with pytest.raises(ValueError, match="site 'nope'"):
         ImitationEnv(EnvConfig(mimic=MimicConfig(sites=["upper_body", "nope"])), TINY_XML, tiny_layout(), [ref])
-    with pytest.raises(ValueError, match=r"priors\[0\]\.E_lat"):
-        env.make_params([ref], Prior(ref.qpos, ref.qvel, np.zeros(3), np.zeros(50), np.ones(50, bool),
-                                           np.ones(11), np.ones(10)))
+    bad = SimpleNamespace(target_qpos=ref.qpos, target_qvel=ref.qvel, E_lat=np.zeros(3), E_ref=np.zeros(50),
+                          valid=np.ones(50, bool), s_q=np.ones(11), s_qd=np.ones(10))
+    with pytest.raises(ValueError, match=r"priors\[0\]\.E_lat: shape"):  # a duck-typed prior is checked as a Prior
+        env.make_params([ref], bad)
+    with pytest.raises(ValueError, match=r"Prior\.E_lat: shape"):
+        Prior(ref.qpos, ref.qvel, np.zeros(3), np.zeros(50), np.ones(50, bool), np.ones(11), np.ones(10))
+    short = Prior(ref.qpos[:40], ref.qvel[:40], np.zeros(40), np.zeros(40), np.ones(40, bool), np.ones(11), np.ones(10))
+    with pytest.raises(ValueError, match=r"priors\[0\]\.target_qpos: shape"):  # frames must match the reference
+        env.make_params([ref], short)
     with pytest.raises(ValueError, match=r"references\[0\]\.qvel"):
         env.make_params([ref._replace(qvel=ref.qvel[:, :5])])
+
+
+def test_prior_is_validated_and_masked_once_when_made():
+    T = 6
+    tq, tv = np.full((T, 11), 0.5), np.full((T, 10), 0.25)
+    tq[0] = np.nan  # an invalid frame may hold anything
+    valid = np.array([False, True, True, True, True, False])
+    p = Prior(tq, tv, np.arange(T, dtype=float), np.ones(T), valid, np.full(11, 0.2), np.ones(10))
+    assert np.all(p.target_qpos[~valid][:, [0, 1, 2, 4, 5, 6, 7]] == 0) and np.all(p.target_qpos[~valid, 3] == 1)
+    assert np.all(p.target_qvel[~valid] == 0) and np.all(p.E_lat[~valid] == 0) and np.all(p.E_ref[~valid] == 0)
+    np.testing.assert_array_equal(p.target_qpos[valid], tq[valid])  # valid frames untouched
+    assert np.isnan(tq[0, 0])  # the caller's arrays are left as they were
+    assert p.valid.dtype == bool
+    nan_valid = tv.copy()
+    nan_valid[2, 1] = np.inf
+    with pytest.raises(ValueError, match=r"Prior\.target_qvel: non-finite values at valid entries"):
+        Prior(tq, nan_valid, np.zeros(T), np.zeros(T), valid, np.full(11, 0.2), np.ones(10))
+    with pytest.raises(ValueError, match=r"Prior\.s_qd: .*non-negative"):
+        Prior(tq, tv, np.zeros(T), np.zeros(T), valid, np.full(11, 0.2), -np.ones(10))
+    with pytest.raises(ValueError, match=r"lacks \['E_ref'"):
+        as_prior(SimpleNamespace(target_qpos=tq, target_qvel=tv, E_lat=np.zeros(T), valid=valid,
+                                 s_q=np.ones(11), s_qd=np.ones(10)))
 
 
 def test_solver_choice_reaches_the_model_and_stays_out_of_old_identities():

@@ -51,6 +51,7 @@ from sdo import reward as sdo_reward
 from sdo.config import EnvConfig, SDOConfig
 from sdo.control import physics
 from sdo.control.mimic import MIMIC_TERMS, MimicState, mimic_reward, site_velocity
+from sdo.prior.types import as_prior
 
 __all__ = [
     "SDOParams",
@@ -316,25 +317,20 @@ class ImitationEnv:
             out["z_lo"][i] = np.min(r.qpos[:, 2])
             out["z_hi"][i] = np.max(r.qpos[:, 2])
             if priors is not None:
-                p = priors[i]
+                try:  # validated and masked once, where the prior is made (sdo.prior.types.Prior)
+                    p = as_prior(priors[i])
+                except ValueError as e:
+                    raise _err(f"priors[{i}]{str(e)[len('Prior'):]}") from None
                 pshapes = {"target_qpos": (L, nq), "target_qvel": (L, nv), "E_lat": (L,), "E_ref": (L,),
                            "valid": (L,), "s_q": (nq,), "s_qd": (nv,)}
                 for k, shp in pshapes.items():
                     if tuple(np.shape(getattr(p, k))) != shp:
                         raise _err(f"priors[{i}].{k}: shape {np.shape(getattr(p, k))}, expected {shp}")
-                valid = np.asarray(p.valid, bool)
-                for k in ("target_qpos", "target_qvel", "E_lat", "E_ref"):
-                    v = np.asarray(getattr(p, k))
-                    if not np.all(np.isfinite(v[valid])):
-                        raise _err(f"priors[{i}].{k}: non-finite values at valid entries")
-                if np.any(np.asarray(p.s_q)[self.pos_idx] < 0) or np.any(np.asarray(p.s_qd) < 0):
-                    raise _err(f"priors[{i}]: negative scale in s_q/s_qd")
-                out["prior_qpos"][i, :L] = np.where(valid[:, None], p.target_qpos, 0.0)
-                out["prior_qpos"][i, :L, 3] = np.where(valid, p.target_qpos[:, 3], 1.0)
-                out["prior_qvel"][i, :L] = np.where(valid[:, None], p.target_qvel, 0.0)
-                out["E_lat"][i, :L] = np.where(valid, p.E_lat, 0.0)
-                out["E_ref"][i, :L] = np.where(valid, p.E_ref, 0.0)
-                out["valid"][i, :L] = valid
+                out["prior_qpos"][i, :L] = p.target_qpos
+                out["prior_qvel"][i, :L] = p.target_qvel
+                out["E_lat"][i, :L] = p.E_lat
+                out["E_ref"][i, :L] = p.E_ref
+                out["valid"][i, :L] = p.valid
                 if i == 0:
                     out["s_q"][:] = p.s_q
                     out["s_qd"][:] = p.s_qd
