@@ -23,9 +23,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 
-from .runner import EXIT_FAILED, EXIT_TERMINATED, EXIT_USAGE, EngineError
+from .executors import ExecutorError
+from .plan import make_plan
+from .progress import print_plan
+from .registry import RegistryError
+from .runner import (EXIT_FAILED, EXIT_TERMINATED, EXIT_USAGE, EngineError, check_plan, run_study, sync_study,
+                     verify_study)
+from .spec import SpecError, load_study
+from .store import RunStore, StoreError
 
 COMMANDS = ("sync", "status", "verify")
 
@@ -124,15 +132,8 @@ def main(argv: list[str] | None = None) -> int:
             args.sync_every = 10.0
     if getattr(args, "tracking_uri", None) is None and cmd in ("run", "sync"):
         args.tracking_uri = "sqlite:///mlflow.db"
-    from .executors import ExecutorError
-    from .registry import RegistryError
-    from .spec import SpecError
-    from .store import StoreError
-
     terminated = []
     if cmd != "run" or args.dry_run:  # SIGTERM outside a run: exit 143 in one line, no traceback
-        import signal
-
         def on_term(signum, frame):
             terminated.append(signum)
             raise KeyboardInterrupt
@@ -140,30 +141,19 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, on_term)
     try:
         if cmd == "verify":
-            from .runner import verify_study
-
             n = verify_study(args.spec, overrides=args.overrides, store=args.store, only=args.only)
             return EXIT_FAILED if n else 0
         if cmd == "sync":
-            from .runner import sync_study
-
             n = sync_study(args.spec, overrides=args.overrides, store=args.store, tracking_uri=args.tracking_uri,
                            only=args.only, wait=args.wait)
             print(f"synced {n} runs into {args.tracking_uri}")
             return 0
         if cmd == "status" or args.dry_run:
-            from .plan import make_plan
-            from .progress import print_plan
-            from .spec import load_study
-            from .store import RunStore
-
             study = load_study(args.spec, args.overrides)
             if args.only and args.only not in study.stages:
                 raise SpecError(args.spec, "--only", f"unknown stage '{args.only}'")
             plan = make_plan(study, RunStore(args.store), only=args.only)
             if cmd == "run":  # a dry run refuses what the run would refuse
-                from .runner import check_plan
-
                 check_plan(plan, redo=not args.no_redo, reuse_lock=args.reuse_lock)
             if args.json:
                 json.dump(plan.to_json(), sys.stdout, indent=1)
@@ -171,8 +161,6 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 print_plan(plan)
             return 0
-        from .runner import run_study
-
         res = run_study(args.spec, overrides=args.overrides, store=args.store, executor=args.executor,
                         ray_address=args.ray_address, tracking_uri=None if args.no_mlflow else args.tracking_uri,
                         only=args.only, stages_modules=args.stages_module, retry_failed=args.retry_failed,

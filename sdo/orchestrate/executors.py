@@ -29,7 +29,7 @@ from typing import Any, Callable, Protocol
 from .context import Interrupted, RunContext, RunFailed
 from .registry import get_stage
 from .spec import typed_run_config
-from .store import RunStore, StoreError, atomic_write_json
+from .store import RunStore, StoreError, atomic_write_bytes, atomic_write_json
 
 
 class ExecutorError(Exception):
@@ -164,8 +164,6 @@ def run_group(store_root: str, runs: list[dict], modules: list[str], sys_path: l
                 outcomes[ctx.key] = {"key": ctx.key, "status": "failed", "reason": reason}
                 try:
                     if not isinstance(exc, RunFailed):
-                        from .store import atomic_write_bytes
-
                         atomic_write_bytes(rd.path / "error.txt", "".join(traceback.format_exception(exc)).encode())
                     rd.set_status("failed", reason=reason)
                 except OSError as e2:  # disk full / read-only: the reason still reaches the driver
@@ -288,7 +286,7 @@ class RayExecutor:
         self._started_here = False
 
     def start(self) -> None:
-        import ray
+        import ray  # local: ray is slow to import; only the Ray executor needs it
 
         if not ray.is_initialized():
             kw = {"include_dashboard": False, "log_to_driver": True, **self.init_kwargs}
@@ -298,7 +296,7 @@ class RayExecutor:
 
     def check_resources(self, tasks_resources: list[dict]) -> None:
         """Fail at once where a task asks more GPU (or CPU) than any node has: Ray would wait forever."""
-        import ray
+        import ray  # local: ray is slow to import; only the Ray executor needs it
 
         total = ray.cluster_resources()
         nodes = [n for n in ray.nodes() if n.get("Alive")]
@@ -331,7 +329,7 @@ class RayExecutor:
         return ref
 
     def wait(self, timeout: float) -> Finished:
-        import ray
+        import ray  # local: ray is slow to import; only the Ray executor needs it
 
         if not self.inflight:
             return []
@@ -352,13 +350,13 @@ class RayExecutor:
         pass  # the driver's stop file reaches the workers
 
     def cancel_all(self) -> None:
-        import ray
+        import ray  # local: ray is slow to import; only the Ray executor needs it
 
         for ref in list(self.inflight):
             ray.cancel(ref)
 
     def shutdown(self) -> None:
-        import ray
+        import ray  # local: ray is slow to import; only the Ray executor needs it
 
         if self._started_here and ray.is_initialized():
             ray.shutdown()

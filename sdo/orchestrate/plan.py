@@ -41,14 +41,17 @@ import math
 import os
 import subprocess
 from dataclasses import dataclass, field
+from fnmatch import fnmatchcase
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from sdo.data.clips import discover_clips
 from sdo.study import ROLES, SWEPT, resolve_sdo
 
-from .spec import StageSpec, Study, canonical_json, display_path, sha256_json
-from .store import RunStore, StoreError, read_json, read_json_checked, sha256_file
+from .spec import (DatasetStage, SpecError, StageSpec, Study, _ControlStage, canonical_json, display_path,
+                   sha256_json)
+from .store import RunStore, StoreError, atomic_write_json, now, read_json, read_json_checked, sha256_file
 
 SDO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -323,8 +326,6 @@ def select_best(table: list[dict]) -> dict | None:
 def _corpus(collections: tuple[str, ...]) -> dict[str, str] | None:
     """``{clip name: collection}`` of the pybullet corpus (None where it cannot be listed here)."""
     try:
-        from sdo.data.clips import discover_clips
-
         return {k.split("/", 1)[1]: k.split("/", 1)[0] for k in discover_clips(collections)}
     except Exception:  # noqa: BLE001 - no pybullet_data, unknown collection: the dataset stage says so
         return None
@@ -347,10 +348,6 @@ def _catalogue(cfg) -> dict[str, str] | None:
 def check_names(study: Study, names: list[str]) -> None:
     """Clip and reference names of the planned stages against the corpus catalogue, before anything
     runs (the dataset stage would otherwise find them only when reached). SpecError names the field."""
-    from fnmatch import fnmatchcase
-
-    from .spec import DatasetStage, SpecError, _ControlStage
-
     cats: dict[str, dict | None] = {}
     for name in names:
         spec = study.stages[name]
@@ -593,8 +590,6 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
     store = store if isinstance(store, RunStore) else RunStore(store)
     cv = code_version_override or code_version()
     if only and only not in study.stages:
-        from .spec import SpecError
-
         raise SpecError(study.file, "--only", f"unknown stage '{only}'")
     names = study.upstream(only) if only else list(study.stages)
     check_names(study, names)
@@ -612,8 +607,6 @@ def make_plan(study: Study, store: RunStore | str | Path, *, code_version_overri
 
 def write_lock(sp: StagePlan, study: Study) -> dict:
     """Write a finished validation stage's lock file (atomically): the selected values + the table."""
-    from .store import atomic_write_json, now
-
     assert sp.candidates is not None
     best = select_best(sp.candidates)
     if best is None:

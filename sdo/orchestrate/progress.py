@@ -7,6 +7,7 @@ A stage tells its phase through ``ctx.progress(done, total, phase=..., unit=...,
 counts (``env-steps`` for PPO) and ``sps`` is the measured rate per run in that unit."""
 from __future__ import annotations
 
+import os
 import sys
 import time
 from typing import TextIO
@@ -32,8 +33,8 @@ HEADER = ["key", "stage", "kind", "condition", "seed", "params", "status", "reso
 def print_plan(plan, stream: TextIO = sys.stdout) -> None:
     rows = plan_rows(plan)
     if stream.isatty():
-        from rich.console import Console
-        from rich.table import Table
+        from rich.console import Console  # local: rich loads only when printing to a terminal
+        from rich.table import Table  # local: rich loads only when printing to a terminal
 
         t = Table(title=f"study {plan.study.name}: {len(rows)} runs", show_lines=False)
         for h in HEADER:
@@ -88,8 +89,6 @@ class PlainReporter:
     A line identical to the stage's previous one is never printed again."""
 
     def __init__(self, stream: TextIO = sys.stdout, every: float | None = None, clock=time.monotonic):
-        import os
-
         self.stream = stream
         self.every = float(os.environ.get("SDO_PROGRESS_EVERY", "15")) if every is None else every
         self.clock = clock
@@ -180,9 +179,10 @@ class PlainReporter:
 class RichReporter(PlainReporter):
     def __init__(self, stream: TextIO = sys.stdout):
         super().__init__(stream)
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeRemainingColumn
-        from rich.text import Text
+        from rich.console import Console  # local: rich loads only when printing to a terminal
+        from rich.progress import (  # local: rich loads only when printing to a terminal
+            BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeRemainingColumn)
+        from rich.text import Text  # local: rich loads only when printing to a terminal
 
         class Speed(ProgressColumn):
             def render(self, task):
@@ -247,8 +247,8 @@ def print_summary(plan, stream: TextIO = sys.stdout) -> None:
                      ", ".join(f"{k}={v}" for k, v in sorted(sp.lock["locked"].items())) if sp.lock else ""])
     head = ["stage", "kind", "status", "runs", "done", "failed", "locked"]
     if stream.isatty():
-        from rich.console import Console
-        from rich.table import Table
+        from rich.console import Console  # local: rich loads only when printing to a terminal
+        from rich.table import Table  # local: rich loads only when printing to a terminal
 
         t = Table(title="summary")
         for h in head:

@@ -6,6 +6,8 @@ One driver per store: the driver holds ``<store>/.lock`` (``fcntl.flock``) for i
 second one is refused at once (or waits, ``wait=True``)."""
 from __future__ import annotations
 
+import errno
+import importlib.util
 import os
 import signal
 import sys
@@ -16,10 +18,13 @@ from pathlib import Path
 from typing import TextIO
 
 from .executors import Executor, ExecutorError, InProcessExecutor, RayExecutor, payload
+from .headline import study_outcome
 from .plan import Plan, make_plan, write_lock
+from .progress import make_reporter, print_summary
 from .registry import RegistryError, get_stage, stage_modules
 from .spec import SpecError, Study, load_study
 from .store import RunStore, StoreBusy, StoreError
+from .tracking import Tracker
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 130, 143
 
@@ -39,8 +44,6 @@ class StudyResult:
 
 
 def ray_available() -> bool:
-    import importlib.util
-
     return importlib.util.find_spec("ray") is not None
 
 
@@ -120,8 +123,6 @@ def run_study(spec_path: str | os.PathLike, *, overrides: list[str] | tuple[str,
 
 def _lock_store(st: RunStore, plan: Plan, wait: bool, stream: TextIO):
     """Take the store's lock (None: a read-only store with nothing to write)."""
-    import errno
-
     try:
         return st.lock(wait=wait, on_wait=lambda msg: stream.write(msg + "\n"))
     except StoreBusy as e:
@@ -152,8 +153,6 @@ def check_plan(plan: Plan, redo: bool = True, reuse_lock: bool = False, stream: 
 def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, executor, ray_address, ray_init,
                 tracking_uri, only, retry_failed, stream, handle_sigint, sync_every, report, report_dir, redo,
                 reuse_lock) -> StudyResult:
-    from .progress import make_reporter, print_summary
-
     plan = make_plan(study, st, only=only)  # again: the store may have moved on while we waited
     check_plan(plan, redo, reuse_lock, stream)
     if executor == "auto":
@@ -170,8 +169,6 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
         raise
     tracker = None
     if tracking_uri:
-        from .tracking import Tracker
-
         try:
             tracker = Tracker(tracking_uri, plan).start()  # DB + experiment exist before any task is submitted
         except Exception as e:  # noqa: BLE001
@@ -282,8 +279,6 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
     interrupted = stop.is_set()
     outcome = None
     if not interrupted:  # the report (when asked) and the headline, printed last, logged on the parents
-        from .headline import study_outcome
-
         outcome = study_outcome(spec_path, overrides, st, report=report, report_dir=report_dir,
                                 tracker=None if sync_error else tracker, stream=stream)
     stream.write(f"results: {st.root}\n")
@@ -366,8 +361,6 @@ def sync_study(spec_path, *, overrides=(), store="runs", tracking_uri="sqlite://
                wait: bool = False) -> int:
     """Re-sync the whole store into MLflow (e.g. after the server was down, or for run dirs made on a
     machine without MLflow). Returns the number of runs synced."""
-    from .tracking import Tracker
-
     study = load_study(spec_path, overrides)
     st = RunStore(store)
     plan = make_plan(study, st, only=only)

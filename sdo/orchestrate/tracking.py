@@ -24,9 +24,13 @@ on the next sync. ``mlflow`` is imported only when a Tracker starts.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import logging
+import math
 import os
 import socket
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -35,7 +39,7 @@ from urllib.parse import urlparse
 from sdo.study import CONTROL_KINDS
 
 from .plan import Plan, PlannedRun, StagePlan, git_sha
-from .store import RunStore, StoreError, atomic_write_json, read_json_checked
+from .store import RunStore, StoreError, StoreLock, atomic_write_json, read_json_checked
 
 DEFAULT_URI = "sqlite:///mlflow.db"
 _MAX_PARAM = 6000
@@ -102,8 +106,6 @@ def run_name(r: PlannedRun) -> str:
 
 def stage_summary(sp: StagePlan, store: RunStore) -> dict[str, float]:
     """The ``summary.*`` metrics of a stage parent run, from its finished runs' results."""
-    import math
-
     out: dict[str, float] = {}
     done = [r for r in sp.runs if r.key and r.status == "done"]
     out["summary.runs"] = float(len(sp.runs))
@@ -169,8 +171,6 @@ class Tracker:
 
     # -- setup (before any worker starts: sqlite schema creation must not race)
     def start(self) -> "Tracker":
-        import logging
-
         logging.getLogger("mlflow").setLevel(logging.WARNING)
         logging.getLogger("alembic").setLevel(logging.WARNING)
         probe_server(self.uri)
@@ -178,15 +178,10 @@ class Tracker:
         # failed sync stops syncing (the store has everything: `sdo-run sync` later)
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
         os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "15")
-        from mlflow.tracking import MlflowClient
+        from mlflow.tracking import MlflowClient  # local: MLflow costs seconds to import
 
         db = sqlite_path(self.uri)
         if db is not None:  # two drivers (two stores, one mlflow.db): one creates the schema at a time
-            import hashlib
-            import tempfile
-
-            from .store import StoreLock
-
             # the lock file lives in the temp dir (sqlite is one host), never beside the db in a checkout
             lock = Path(tempfile.gettempdir()) / f"sdo-mlflow-{hashlib.sha256(str(db).encode()).hexdigest()[:16]}.lock"
             with StoreLock(lock, what=f"MLflow database {db}").acquire(wait=True):
@@ -236,8 +231,6 @@ class Tracker:
         tags = self.client.get_run(run_id).data.tags
         spec_hash = self.plan.study.spec_hash()
         if tags.get("sdo.spec_logged") != spec_hash:
-            import tempfile
-
             with tempfile.TemporaryDirectory() as d:
                 p = Path(d) / "resolved_spec.json"
                 p.write_text(json.dumps(self.plan.study.resolved(), indent=1))
@@ -248,7 +241,7 @@ class Tracker:
         return run_id
 
     def finish_parent(self, sp: StagePlan) -> None:
-        from mlflow.entities import Metric, RunTag
+        from mlflow.entities import Metric, RunTag  # local: MLflow costs seconds to import
 
         run_id = self.parent(sp)
         if sp.lock is not None:
@@ -320,7 +313,7 @@ class Tracker:
         return self._meta(key).get("run_id")
 
     def sync_run(self, r: PlannedRun) -> str | None:
-        from mlflow.entities import Metric, Param, RunStatus, RunTag
+        from mlflow.entities import Metric, Param, RunStatus, RunTag  # local: MLflow costs seconds to import
 
         rd = self.store.run(r.key)
         if not rd.exists():
