@@ -13,20 +13,8 @@ from .context import Interrupted, RunContext, RunFailed
 from .plan import Plan, PlannedRun, StagePlan, code_version, make_plan, refine_axis, run_key
 from .registry import register_stage
 from .spec import SpecError, Study, load_study
+from .runner import run_study, sync_study
 from .store import RunDir, RunStore, atomic_write_bytes, atomic_write_json
-
-
-def run_study(spec_path, **opts):
-    """See :func:`sdo.orchestrate.runner.run_study`."""
-    from .runner import run_study as _run
-
-    return _run(spec_path, **opts)
-
-
-def sync_study(spec_path, **opts):
-    from .runner import sync_study as _sync
-
-    return _sync(spec_path, **opts)
 
 
 __all__ = [

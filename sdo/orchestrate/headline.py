@@ -36,7 +36,7 @@ def study_outcome(spec_path, overrides, st: RunStore, *, report: bool, report_di
             stream.write("writing: the study report (figures, tables, paired statistics)\n")
             stream.flush()
         try:
-            from .report_source import build_report_from_spec
+            from .report_source import build_report_from_spec  # local: pandas/matplotlib (the report) load only once the runs are over
 
             res = build_report_from_spec(str(spec_path), out_dir=report_dir, store=str(st.root),
                                          overrides=list(overrides or ()))
@@ -54,8 +54,8 @@ def study_outcome(spec_path, overrides, st: RunStore, *, report: bool, report_di
             out.report_dir = str(res.out_dir)
     if out.headline is None:
         try:
-            from analysis.headline import build_headline
-            from .report_source import collect_study
+            from analysis.headline import build_headline  # local: pandas/matplotlib (the report) load only once the runs are over
+            from .report_source import collect_study  # local: pandas/matplotlib (the report) load only once the runs are over
 
             tables, study, _ = collect_study(spec_path=str(spec_path), store=str(st.root), overrides=list(overrides or ()))
             out.headline = build_headline(tables, study)

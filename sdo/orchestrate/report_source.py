@@ -24,6 +24,7 @@ from .plan import code_version as _code_version
 from .plan import git_sha, make_plan
 from .spec import SpecError, load_study
 from .store import RunStore
+from .tracking import stage_window
 
 PACKAGES = ("jax", "jaxlib", "flax", "optax", "mujoco", "mujoco-mjx", "numpy", "scipy", "pandas",
             "matplotlib", "mlflow", "ray", "pydantic")
@@ -100,8 +101,6 @@ def _settings(plan, store: RunStore | None = None) -> dict | None:
 def stage_rows(plan, store: RunStore) -> list[dict]:
     """One row per stage: what finished, the locked values, and the stage's wall time (from the first
     run's start to the last run's end, as the store recorded them)."""
-    from .tracking import stage_window
-
     out = []
     for sp in plan.stages.values():
         c: dict[str, int] = {}

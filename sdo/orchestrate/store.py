@@ -29,6 +29,7 @@ to ``<store>/.quarantine/``) and the runs that consumed it are redone when its n
 from __future__ import annotations
 
 import errno
+import fcntl
 import hashlib
 import io
 import json
@@ -42,6 +43,8 @@ from typing import Any
 import numpy as np
 
 from sdo.io import atomic_write, fsync_dir
+
+from .spec import sha256_json  # the same canonical JSON as run keys
 
 STATUS_FILE = "status.json"
 RESULTS_FILE = "results.json"
@@ -297,7 +300,6 @@ class RunDir:
         try:
             cfg = self.config()
             if cfg is not None and all(k in cfg for k in IDENTITY_FIELDS):
-                from .spec import sha256_json  # the same canonical JSON as run keys
 
                 if sha256_json({k: cfg[k] for k in IDENTITY_FIELDS})[:16] != self.key:
                     out.append(f"{self.path / 'config.json'}: does not hash to the run key {self.key} (edited or corrupt)")
@@ -544,8 +546,6 @@ class StoreLock:
         return f"pid {info.get('pid', '?')} on {info.get('host', '?')} since {since}"
 
     def acquire(self, wait: bool = False, on_wait=None, poll: float = 0.2) -> "StoreLock":
-        import fcntl
-
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         told = False
@@ -575,8 +575,6 @@ class StoreLock:
 
     def release(self) -> None:
         if self.fd is not None:
-            import fcntl
-
             try:
                 os.ftruncate(self.fd, 0)
             except OSError:
