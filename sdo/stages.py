@@ -4,6 +4,8 @@ The engine (``sdo.orchestrate``) imports this module lazily and calls the functi
 with a :class:`~sdo.orchestrate.context.RunContext`; they read their inputs from upstream run
 directories, checkpoint through ``ctx.ckpt``, log metrics through ``ctx.log_metrics`` and store
 their outputs with ``ctx.write_artifact``. Nothing here re-implements science: it only wires.
+The driver imports this module too (to register the stages), so JAX, MuJoCo and pandas are imported
+inside the stage functions that use them.
 
 Artifacts (under ``<run>/artifacts/``):
   dataset      dataset.npz                         (sdo.data.MotionDataset)
@@ -14,13 +16,17 @@ Artifacts (under ``<run>/artifacts/``):
 from __future__ import annotations
 
 import json
+import logging
 import math
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sdo.config import SDOConfig
+from sdo.data.dataset import MotionDataset
 from sdo.orchestrate.context import Interrupted, RunContext, RunFailed
 from sdo.orchestrate.registry import register_stage
 from sdo.study import ROLES, control_references, control_role, prior_filename, resolve_sdo
@@ -47,8 +53,6 @@ _DATASETS: dict[str, Any] = {}
 
 def load_dataset(ctx: RunContext):
     """The dataset of the ``data`` input (cached per process: grouped runs share it)."""
-    from sdo.data.dataset import MotionDataset
-
     p = _artifact(ctx.inputs["data"], "dataset.npz")
     key = str(p.resolve())
     if key not in _DATASETS:
@@ -68,7 +72,7 @@ def _write_file_artifact(ctx: RunContext, name: str, writer, *, log: bool = Fals
 @register_stage("dataset")
 def run_dataset(ctx: RunContext) -> dict:
     """Build the corpus (pybullet's DeepMimic clips, or an exported file) and store it as one file."""
-    from sdo.data.build import build_dataset
+    from sdo.data.build import build_dataset  # local: keeps MuJoCo out of the driver
 
     ds = build_dataset(ctx.cfg.data)
     sha = ds.sha256()
@@ -84,8 +88,9 @@ def run_dataset(ctx: RunContext) -> dict:
 @register_stage("pretrain")
 def run_pretrain(ctx: RunContext) -> dict:
     """Two-stage predictor pretraining (Eqs. 7-8) on the pretraining role's windows."""
-    from sdo.model.train import PredictorBundle, param_count, train_predictor
-    from sdo.model.windows import (anchor_of, clip_groups, clip_states, heading_of, make_windows, refine_split,
+    from sdo.model.train import PredictorBundle, param_count, train_predictor  # local: keeps JAX out of the driver
+    from sdo.model.windows import (  # local: keeps JAX out of the driver
+                                   anchor_of, clip_groups, clip_states, heading_of, make_windows, refine_split,
                                    split_windows, window_counts, window_state_stats)
 
     ds = load_dataset(ctx)
@@ -128,7 +133,7 @@ def run_pretrain(ctx: RunContext) -> dict:
 
 
 def load_bundle(ctx: RunContext):
-    from sdo.model.train import PredictorBundle
+    from sdo.model.train import PredictorBundle  # local: keeps JAX out of the driver
 
     p = _artifact(ctx.inputs["predictor"], "predictor.msgpack")
     return PredictorBundle.from_bytes(p.read_bytes(), where=str(p))
@@ -139,16 +144,15 @@ def load_bundle(ctx: RunContext):
 def run_calibration(ctx: RunContext) -> dict:
     """Sec. 3.6 calibration, the trajectory-bound priors (Alg. 1), prior sanity, the forecast baselines
     and the energy-error tables (Sec. 4.5, pooled and within clip)."""
-    import logging
+    import pandas as pd  # local: pandas is slow to import
 
-    import pandas as pd
-
-    from sdo.model.forecast import forecast_summary, forecast_table, model_label
-    from sdo.model.windows import clip_groups, window_counts
-    from sdo.prior.analysis import energy_error_tables
-    from sdo.prior.build import build_prior, save_prior
-    from sdo.prior.calibrate import calibrate_dataset, save_calibration
-    from sdo.prior.sanity import (SANITY_COLUMNS, distribution_rows, perfect_tracker_distances, sanity_rows,
+    from sdo.model.forecast import forecast_summary, forecast_table, model_label  # local: keeps JAX out of the driver
+    from sdo.model.windows import clip_groups, window_counts  # local: keeps JAX out of the driver
+    from sdo.prior.analysis import energy_error_tables  # local: keeps JAX out of the driver
+    from sdo.prior.build import build_prior, save_prior  # local: keeps JAX out of the driver
+    from sdo.prior.calibrate import calibrate_dataset, save_calibration  # local: keeps JAX out of the driver
+    from sdo.prior.sanity import (  # local: keeps JAX out of the driver
+                                  SANITY_COLUMNS, distribution_rows, perfect_tracker_distances, sanity_rows,
                                   sanity_verdict)
 
     ds = load_dataset(ctx)
@@ -255,9 +259,9 @@ def build_control_env(ds, cfg, kind: str, calibration: Path, *, worlds: int | No
     ``ControlRunConfig`` or a stage model), ``calibration`` the calibration run's artifacts folder
     (its ``prior_*.npz`` files, ``sdo.study.prior_filename``). The stages and
     ``scripts/reevaluate.py`` build their envs here. Raises ``RunFailed`` naming what is missing."""
-    from sdo.control.env import ImitationEnv
-    from sdo.prior.artifacts import ArtifactError
-    from sdo.prior.build import load_prior
+    from sdo.control.env import ImitationEnv  # local: keeps JAX out of the driver
+    from sdo.prior.artifacts import ArtifactError  # local: keeps JAX out of the driver
+    from sdo.prior.build import load_prior  # local: keeps JAX out of the driver
 
     refs = control_references(cfg.env.references, ds.roles, kind)
     if not refs:
@@ -284,7 +288,7 @@ def control_env(ctx: RunContext, group_size: int = 1):
     """The imitation env (and its PPO trainer) for a control run; cached so that runs and stages
     that share references and settings share one compiled program. ``group_size`` runs are stepped
     at once (the Warp backend sizes its contact buffers for all their envs)."""
-    from sdo.control.ppo import make_train
+    from sdo.control.ppo import make_train  # local: keeps JAX out of the driver
 
     ds = load_dataset(ctx)
     cfg = ctx.cfg
@@ -303,15 +307,14 @@ def control_env(ctx: RunContext, group_size: int = 1):
 def sdo_params_for(ctx: RunContext):
     """Eq. 20's parameters of a run: the stage's (locked) SDO values, the swept cell, the condition
     (``sdo.study.resolve_sdo``, the rule the plan resolved the run's config with; it is idempotent)."""
-    from sdo.config import SDOConfig
-    from sdo.control.env import SDOParams
+    from sdo.control.env import SDOParams  # local: keeps JAX out of the driver
 
     vals = resolve_sdo(ctx.cfg.sdo.model_dump(), ctx.condition, cell=ctx.params)
     return SDOParams.from_config(SDOConfig(**vals)), vals
 
 
 def _device() -> str:
-    import jax
+    import jax  # local: keeps JAX out of the driver
 
     d = jax.devices()[0]
     return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
@@ -344,16 +347,15 @@ def _control_group(ctxs: list[RunContext]) -> list:
                 out[i] = r
         return [out[i] for i in range(len(ctxs))]
 
-    import time
+    import jax  # local: keeps JAX out of the driver
+    import jax.numpy as jnp  # local: keeps JAX out of the driver
 
-    import jax
-    import jax.numpy as jnp
-
-    from sdo.control.env import SDOParams
-    from sdo.control.evaluate import evaluate
-    from sdo.control.checkpoint import (policy_from_runner, restore_runner, restore_runners, serialize_policy,
+    from sdo.control.env import SDOParams  # local: keeps JAX out of the driver
+    from sdo.control.evaluate import evaluate  # local: keeps JAX out of the driver
+    from sdo.control.checkpoint import (  # local: keeps JAX out of the driver
+                                        policy_from_runner, restore_runner, restore_runners, serialize_policy,
                                         serialize_runner)
-    from sdo.control.train_loop import train_many
+    from sdo.control.train_loop import train_many  # local: keeps JAX out of the driver
 
     t_start = time.perf_counter()
     c0 = ctxs[0]
@@ -447,8 +449,8 @@ def _control_group(ctxs: list[RunContext]) -> list:
 
 
 def _rollout_pictures(ctxs, res, env, ppo, results) -> None:
-    from sdo.control.checkpoint import policy_from_runner
-    from sdo.control.rollout_plot import plot_rollout, rollout
+    from sdo.control.checkpoint import policy_from_runner  # local: keeps JAX out of the driver
+    from sdo.control.rollout_plot import plot_rollout, rollout  # local: keeps JAX, matplotlib out of the driver
 
     first_seed = min(c.seed for c in ctxs)
     for i, c in enumerate(ctxs):
