@@ -29,8 +29,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from sdo.model.train import param_count, predict_chunked
 from sdo.model.windows import (STD_FLOOR, anchor_windows, denormalise, heading_windows, make_windows, normalise,
-                               nq_of_state_dim, rotate_yaw)
+                               nq_of_state_dim, rotate_yaw, split_windows, window_counts)
 
 EVAL_ANCHOR = (0, 1)
 FORECASTS = ("refined", "coarse", "hold_last", "constant_velocity", "linear")
@@ -150,8 +151,6 @@ def from_model_frame(X_norm, bundle, frame: dict) -> np.ndarray:
 def predictor_forecast(bundle, H, off=None) -> dict:
     """The frozen predictor on evaluation-frame histories: ``coarse``, ``refined`` (physical, evaluation
     frame), and the raw normalised outputs ``z``, ``coarse_n``, ``refined_n`` (for Eqs. 9-13)."""
-    from sdo.model.train import predict_chunked  # noqa: PLC0415 - keep this module importable without jax
-
     Hn, frame = model_inputs(H, bundle, off)
     out = predict_chunked(bundle.params, bundle.cfg, Hn)
     return {"coarse": from_model_frame(out["coarse"], bundle, frame),
@@ -206,7 +205,6 @@ def forecast_rows(H, Y, *, bundle, W, mean, std, horizons, nq: int, quat_blocks=
 
 def model_label(cfg, state_dim: int) -> str:
     """A short name of a predictor configuration: ``table1`` at Table 1's sizes, else its sizes."""
-    from sdo.model.train import param_count  # noqa: PLC0415
 
     sizes = (cfg.d_model, cfg.heads, cfg.enc_layers, cfg.dec_layers, cfg.ff_dim, cfg.latent_dim, cfg.refine_steps)
     if sizes == (512, 8, 6, 6, 2048, 256, 20):
@@ -231,9 +229,7 @@ def forecast_table(pretrain_clips: Sequence[Any], unseen_clips: Sequence[Any], b
     ``heldout_fraction`` is None). The ridge baseline is fitted on the pretraining *training* windows
     (all windows when there is no split); scores use :func:`eval_stats` of the pretraining clips.
     """
-    import pandas as pd  # noqa: PLC0415
-
-    from sdo.model.windows import split_windows, window_counts  # noqa: PLC0415
+    import pandas as pd  # noqa: PLC0415  local: pandas is slow to import; only this table needs it
 
     c = bundle.cfg if bundle is not None else None
     N, M = (c.n_hist, c.n_fut) if c is not None else (3, max(horizons))
