@@ -8,12 +8,16 @@ from :class:`analysis.report.StudyTables` (pandas / scipy only, no JAX, no engin
 """
 from __future__ import annotations
 
+import html
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
 import pandas as pd
+from scipy import stats
+
+from analysis.stats import min_detectable_dz
 
 # What the paper reports for its formal study (Sec. 5.3, Table 5): the budget and the effect it found.
 PAPER = {"total_timesteps": 300_000_000, "seeds": 5, "mean_diff": 0.4795, "relative_pct": 2.92, "dz": 1.381}
@@ -77,8 +81,6 @@ def _paired(formal: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, list] | None:
 
 
 def _t_ci(d: np.ndarray, alpha: float = 0.05) -> tuple[float | None, float | None, float | None]:
-    from scipy import stats
-
     if len(d) < 2:
         return None, None, None
     sd = float(np.std(d, ddof=1))
@@ -192,7 +194,6 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) 
             msg = (f"warning: budget below what the paper's effect needs ({'; '.join(short)}; the paper found "
                    f"+{PAPER['mean_diff']} return, +{PAPER['relative_pct']} %, d_z {PAPER['dz']}")
             if n_pairs >= 2:
-                from analysis.stats import min_detectable_dz
 
                 mdz = min_detectable_dz(n_pairs)
                 msg += f"; {n_pairs} seeds detect only d_z >= {mdz:.2g} at 80 % power"
@@ -204,7 +205,6 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) 
 
 
 def headline_html(h: Headline) -> str:
-    import html
 
     e = html.escape
     items = "".join(f"<li class='{'warn' if ln.startswith('warning:') else ''}'>{e(ln)}</li>" for ln in h.lines[1:])

@@ -25,10 +25,12 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+import matplotlib
 import pandas as pd
 
 from analysis import figures as F
 from analysis import tables as T
+from analysis.headline import build_headline, headline_html
 from analysis.stats import compare_family
 from sdo.study import CONDITIONS
 
@@ -138,8 +140,6 @@ def _pkg_source_hash() -> str:
     here = Path(__file__).resolve().parent
     for name in ("figures.py", "tables.py", "report.py", "stats.py"):
         h.update((here / name).read_bytes())
-    import matplotlib
-
     h.update(matplotlib.__version__.encode())
     return h.hexdigest()
 
@@ -407,7 +407,6 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
 
     files, built, skipped = _build_stale(artifacts, out, force, missing, study, provenance)
 
-    from analysis.headline import build_headline
 
     head = build_headline(tables, study, paired)
     T.atomic_write_text(out / "headline.txt", head.text())
@@ -727,7 +726,6 @@ def paired_summary_frame(paired: Mapping[str, Any]) -> pd.DataFrame:
 
 
 def _render_index(study, artifacts, files, missing, paired, provenance, runs, head=None) -> str:
-    from analysis.headline import headline_html
 
     e = html.escape
     parts = [

@@ -274,7 +274,7 @@ def paired_t_power(dz: float, n: int, *, alpha: float = 0.05) -> float:
     ncp = dz * math.sqrt(n)
     p = stats.nct.sf(tcrit, df, ncp) + stats.nct.cdf(-tcrit, df, ncp)
     if not math.isfinite(p):  # scipy's nct loses precision at df = 1 and a large ncp: integrate over chi2
-        from scipy import integrate
+        from scipy import integrate  # local: only this rare fallback needs scipy.integrate
 
         def f(v):
             s = tcrit * math.sqrt(v / df)
@@ -618,7 +618,7 @@ def compare_family(comparisons: Any, **kwargs: Any) -> FamilyResult:
                 raise ValueError(f"compare_family: comparison {name!r} must be (baseline, treatment)")
             pairs[str(name)] = (np.asarray(val[0], dtype=float), np.asarray(val[1], dtype=float))
     else:
-        import pandas as pd
+        import pandas as pd  # local: pandas is slow to import; only a DataFrame input needs it
 
         if not isinstance(comparisons, pd.DataFrame):
             raise TypeError("compare_family: expected a mapping or a pandas DataFrame")

@@ -17,7 +17,7 @@ def _xp(*arrays):
     """The array namespace for ``arrays``: ``jax.numpy`` if any is a JAX array, else numpy."""
     for a in arrays:
         if type(a).__module__.startswith(("jax", "jaxlib")):
-            import jax.numpy as jnp
+            import jax.numpy as jnp  # local: JAX only for JAX inputs
 
             return jnp
     return np

@@ -32,10 +32,10 @@ __all__ = [
 def _xp(*arrays: Any):
     """numpy for numpy/python inputs, jax.numpy as soon as any input is a jax array or tracer."""
     try:
-        import jax
+        import jax  # local: JAX only for JAX inputs (numpy callers stay JAX-free)
 
         if any(isinstance(a, jax.Array) for a in arrays):
-            import jax.numpy as jnp
+            import jax.numpy as jnp  # local: as above
 
             return jnp
     except ImportError:  # pragma: no cover - jax is a project dependency

@@ -12,6 +12,8 @@
 Submodules are imported on use (they pull in jax and mujoco).
 """
 
+import contextlib
+import io
 import sys as _sys
 
 # MJX probes for NVIDIA Warp when it is imported and prints "Failed to import warp: ..." where warp is
@@ -25,13 +27,11 @@ def _quiet_mjx_import() -> None:
     global WARP_IMPORT_ERROR
     if "mujoco.mjx" in _sys.modules:
         return
-    import contextlib
-    import io
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         try:
-            import mujoco.mjx  # noqa: F401
+            import mujoco.mjx  # noqa: F401  local: the probe itself; MuJoCo loads only when it runs
         except Exception:  # noqa: BLE001 - the real import (and its error) happens where it is used
             pass
     out = buf.getvalue()

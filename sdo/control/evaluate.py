@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sdo.config import EvalConfig
+from sdo.config import EvalConfig, PPOConfig
 from sdo.control.env import EnvParams, ImitationEnv, SDOParams
 from sdo.control.ppo import RunningStats, actor_mean, normalize_obs
 
@@ -30,7 +30,6 @@ _CACHE: dict = {}
 def make_evaluator(env: ImitationEnv, n_envs: int, steps: int, activation: str = "tanh",
                    normalize: bool = True, deterministic: bool = True, action_std: float = 0.2):
     """A jitted ``f(actor_params, obs_stats, env_params, rng) -> dict`` of device scalars."""
-    from sdo.config import PPOConfig
 
     cfg = PPOConfig(num_envs=1, num_steps=1, num_minibatches=1, activation=activation)
     sdo = SDOParams(*[jnp.float32(0.0)] * 5)  # beta_eval = 0: the reward is MimicReward alone

@@ -137,7 +137,7 @@ def backend_problem(backend: str | None) -> str | None:
         return f"backend 'warp' needs the warp-lang package (pip install warp-lang==1.18.0): {type(e).__name__}"
     if os.environ.get("SDO_WARP_ALLOW_CPU") == "1":
         return None
-    import jax  # noqa: PLC0415
+    import jax  # noqa: PLC0415  local: JAX only once a Warp backend is asked for
 
     try:
         gpus = [d for d in jax.devices() if d.platform in ("gpu", "cuda")]

@@ -55,10 +55,10 @@ def plot_rollout(ro: dict, path: str | Path, joint_names: tuple[str, ...] = (), 
                  title: str = "rollout vs reference") -> Path:
     """Root height, heading and the first ``n_joints`` hinge angles over time, sim vs reference (PNG,
     written atomically)."""
-    import matplotlib
+    import matplotlib  # local: matplotlib loads only when drawing
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # local: after matplotlib.use('Agg')
 
     q, rq = ro["sim_qpos"], ro["ref_qpos"]
     t = np.arange(len(q)) / ro["rate_hz"]

@@ -64,7 +64,7 @@ class RawClip:
 
 
 def data_root() -> Path:
-    import pybullet_data  # noqa: PLC0415
+    import pybullet_data  # noqa: PLC0415  local: only the pybullet corpus needs it
 
     return Path(pybullet_data.getDataPath())
 

@@ -42,10 +42,10 @@ def _headings(tr: Trajectory) -> np.ndarray:
 
 def plot_trajectory(tr: Trajectory, layout: Layout, model_xml: str, path: str | Path, n_frames: int = 10,
                     curves: tuple[str, ...] = CURVES, title: str | None = None) -> Path:
-    import matplotlib  # noqa: PLC0415
+    import matplotlib  # noqa: PLC0415  local: matplotlib loads only when drawing
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt  # noqa: PLC0415  local: after matplotlib.use('Agg')
 
     parents = body_parents(model_xml)
     bodies = list(layout.body_names)
