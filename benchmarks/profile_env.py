@@ -54,7 +54,7 @@ CONFIGS = {
     "ppo_n10_i2l2": ("ppo", 2048, 2, 2, "", {"n_runs": 10}),
     "sdo_terms_b20480": ("sdo_terms", 20480, 2, 2, "", {}),
     "phys_b20480_i2l2": ("physics", 20480, 2, 2, "", {}),
-    # session 6: where inside mjx.step the time goes, then the knobs that keep the physics
+    # 2026-12-15: where inside mjx.step the time goes, then the knobs that keep the physics
     # (batch size, XLA flags) and one that changes it (the solver), each labelled in the row
     "stages_b20480_i2l2": ("stages", 20480, 2, 2, "", {}),
     "phys_b10240_i2l2": ("physics", 10240, 2, 2, "", {}),

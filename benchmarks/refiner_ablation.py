@@ -7,7 +7,7 @@ Trains the predictor on the dataset's pretraining clips (the pretrain stage's wi
 held-out split) under two refiner set-ups, same seed and steps:
 
 - ``before``: refiner with a randomly initialised head, trained on the same windows as the Transformer
-  (``refine_zero_init=False, refine_fraction=0``; session 1's set-up);
+  (``refine_zero_init=False, refine_fraction=0``; the first predictor's set-up, 2026-12-13);
 - ``after``: zero-initialised head (starts from the coarse future) and cross-fitting (the refiner
   trains on 30 % of the training windows that stage 1 never saw) at a 10x lower learning rate.
 

@@ -10,7 +10,7 @@
 # It is what lets the formal study's 20M-step arm finish inside one 10-minute GPU call; both arms
 # (and every run of a stage) share the same physics.
 # A new study may choose `env: {solver: CG, solver_iterations: 4, ls_iterations: 4}` instead: as far
-# from converged as Newton 2 / 2 and 20 % faster physics on an H200 (reports/README.md, Session 6);
+# from converged as Newton 2 / 2 and 20 % faster physics on an H200 (reports/log.md, 2026-12-15);
 # this one keeps Newton so its stored runs stay valid.
 study: sdo-gpu
 stages:
