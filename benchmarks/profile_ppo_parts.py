@@ -15,6 +15,8 @@ them, so the parts of an update add up:
 - ``physics_scan``: the same with the substeps in a ``lax.scan``, as ``ImitationEnv.step`` runs them;
 - ``env`` / ``env_unroll``: the whole ``ImitationEnv.step`` (reward, SDO terms, termination, reset)
   with random actions, substeps scanned / written out (``ImitationEnv.unroll_substeps``);
+- ``env_nested`` / ``env_nested_unroll``: the same env steps with the worlds as ``n_runs`` x
+  ``num_envs`` under a nested vmap (runs outside, envs inside), the shape the rollout steps them in;
 - ``rollout`` / ``rollout_unroll``: ``Trainer.rollout`` (policy + value MLPs, normalisers, env) of
   all runs (nested vmap), ``num_steps`` steps;
 - ``learn`` (and ``learn_<precision>`` under ``jax.default_matmul_precision``): ``Trainer.learn`` (GAE,
@@ -35,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
-PARTS = ("physics_unroll", "physics_scan", "env", "env_unroll", "rollout", "rollout_unroll", "learn",
+PARTS = ("physics_unroll", "physics_scan", "env", "env_unroll", "env_nested", "env_nested_unroll", "rollout", "rollout_unroll", "learn",
          "learn_tensorfloat32", "learn_highest", "learn_bfloat16", "shuffle", "update", "update_unroll")
 
 
@@ -156,6 +158,18 @@ def main(argv=None) -> None:
 
     timed("env", with_unroll(False, env_run), (st, acts), worlds * args.k)
     timed("env_unroll", with_unroll(True, env_run), (st, acts), worlds * args.k)
+    if want & {"env_nested", "env_nested_unroll"}:
+        nest = lambda x: x.reshape((args.n_runs, args.num_envs) + x.shape[1:])  # noqa: E731
+        st_n = jax.tree.map(nest, st)
+        acts_n = acts.reshape((args.k, args.n_runs, args.num_envs, env.action_size))
+        step_n = jax.vmap(jax.vmap(env.step, in_axes=(0, 0, None)), in_axes=(0, 0, None))
+
+        def env_nested(s, acts):
+            return jax.lax.scan(lambda s, a: (step_n(s, a, sdo1), s.reward.sum()), s, acts)
+
+        timed("env_nested", with_unroll(False, env_nested), (st_n, acts_n), worlds * args.k)
+        timed("env_nested_unroll", with_unroll(True, env_nested), (st_n, acts_n), worlds * args.k)
+        del st_n, acts_n
     del st, acts
 
     # ---- the PPO parts, nested vmap over runs as train_many runs them
