@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from sdo.config import PredictorConfig, PredictorTrainConfig
-    from sdo.model.train import PredictorBundle, init_params, param_count, predict_chunked, step_fns
+    from sdo.model.train import PredictorBundle, fixed_params, init_params, param_count, predict_chunked, step_fns
 
     platform_ = jax.devices()[0].platform
     if a.device == "gpu" and platform_ != "gpu":
@@ -60,6 +60,7 @@ def main(argv=None) -> int:
 
     params = init_params(cfg, D, 0)
     opt, opt2, step1, step2, _, _ = step_fns(cfg, tc, D)
+    fx = fixed_params(H, Y, cfg)  # the untrained parameters (the residual heads' unit and base)
     res = {"device": a.device, "jax_device": str(jax.devices()[0]), "jax": jax.__version__,
            "python": platform.python_version(), "state_dim": D, "batch": batch, "timed_steps": steps,
            "param_count": counts, "config": cfg.model_dump()}
@@ -71,27 +72,27 @@ def main(argv=None) -> int:
         return out, time.perf_counter() - t0
 
     pc, o1 = params["coarse"], opt.init(params["coarse"])
-    (pc, o1, _), compile1 = timed(step1, pc, o1, H, Y)
+    (pc, o1, _), compile1 = timed(step1, pc, o1, H, Y, fx)
     t0 = time.perf_counter()
     for _ in range(steps):
-        pc, o1, loss = step1(pc, o1, H, Y)
+        pc, o1, loss = step1(pc, o1, H, Y, fx)
     jax.block_until_ready(loss)
     dt1 = time.perf_counter() - t0
     res["coarse"] = {"first_step_s": compile1, "step_s": dt1 / steps, "windows_per_s": batch * steps / dt1}
     print(f"coarse: first step {compile1:.1f}s, {dt1 / steps * 1e3:.1f} ms/step, {batch * steps / dt1:.1f} windows/s")
 
     pr, o2 = params["refine"], opt2.init(params["refine"])
-    (pr, o2, _), compile2 = timed(step2, pr, o2, pc, H, Y)
+    (pr, o2, _), compile2 = timed(step2, pr, o2, pc, H, Y, fx)
     t0 = time.perf_counter()
     for _ in range(steps):
-        pr, o2, loss = step2(pr, o2, pc, H, Y)
+        pr, o2, loss = step2(pr, o2, pc, H, Y, fx)
     jax.block_until_ready(loss)
     dt2 = time.perf_counter() - t0
     res["refine"] = {"first_step_s": compile2, "step_s": dt2 / steps, "windows_per_s": batch * steps / dt2}
     print(f"refine: first step {compile2:.1f}s, {dt2 / steps * 1e3:.1f} ms/step, {batch * steps / dt2:.1f} windows/s")
 
     # prior construction: batched inference over all timesteps of a reference (the model part of Alg. 1)
-    bundle = PredictorBundle(cfg, D, np.zeros(D), np.ones(D), {"coarse": pc, "refine": pr})
+    bundle = PredictorBundle(cfg, D, np.zeros(D), np.ones(D), {"coarse": pc, "refine": pr, **(fx if cfg.residual else {})})
     Hs = np.sin(np.arange(ref_frames)[:, None, None] / 50.0 + np.arange(cfg.n_hist)[None, :, None] / 100.0
                 + np.arange(D)[None, None, :]).astype(np.float32)
     _, first = timed(lambda: predict_chunked(bundle.params, cfg, Hs))

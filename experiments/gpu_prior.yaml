@@ -1,6 +1,6 @@
 # Issue 18 on one GPU: Table 1's predictor at full size and the right-sized one (chosen on the CPU by
 # held-out error, experiments/prior_cpu.yaml -> reports/energy/cpu/right_sized.json), both with the
-# residual output and the heading frame, each with its calibration stage (priors, prior sanity,
+# residual output (a correction to a ridge forecast of the history) and the heading frame, each with its calibration stage (priors, prior sanity,
 # forecast baselines, pooled and within-clip Spearman), on data.yaml's separated roles.
 # Run on the GPU machine (in-process, no MLflow), then collect here:
 #   sdo-run experiments/gpu_prior.yaml --executor inprocess --store /tmp/gpu18/runs --no-mlflow --no-report
@@ -24,7 +24,7 @@ stages:
     name: predictor_table1
     inputs: {data: data}
     seed: 0
-    model: {residual: true, heading_invariant: true}   # Table 1 sizes (61.6M parameters)
+    model: {residual: true, heading_invariant: true, residual_base: linear}   # Table 1 sizes (61.6M parameters)
     train: &train {batch_size: 256, learning_rate: 2.0e-4, weight_decay: 1.0e-2, coarse_steps: 6000,
                    refine_train_steps: 1000, refine_learning_rate: 2.0e-5, eval_every: 100, patience: 8,
                    checkpoint_every: 500}
@@ -36,7 +36,7 @@ stages:
     seed: 0
     model: {d_model: 64, heads: 4, enc_layers: 2, dec_layers: 2, ff_dim: 128, latent_dim: 32,
             latent_hidden: 128, refine_steps: 8, refine_blocks: 2, refine_hidden: 128, time_dim: 32,
-            residual: true, heading_invariant: true}
+            residual: true, heading_invariant: true, residual_base: linear}
     train: {batch_size: 64, learning_rate: 1.0e-3, weight_decay: 1.0e-2, coarse_steps: 6000,
             refine_train_steps: 1000, refine_learning_rate: 1.0e-4, eval_every: 100, patience: 8,
             checkpoint_every: 500}

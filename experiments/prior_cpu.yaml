@@ -47,6 +47,22 @@ stages:
             latent_hidden: 128, refine_steps: 8, refine_blocks: 2, refine_hidden: 128, time_dim: 32}
     train: *train
 
+  # the residual heads correct the ridge forecast on the history instead of the last frame
+  # (PredictorConfig.residual_base: at initialisation the predictor is the ridge forecast)
+  - kind: pretrain
+    name: predictor_xs_linear
+    inputs: {data: data}
+    seed: 0
+    model: {<<: *xs, residual_base: linear}
+    train: *train
+
+  - kind: pretrain
+    name: predictor_s_linear
+    inputs: {data: data}
+    seed: 0
+    model: {<<: *s, residual_base: linear}
+    train: *train
+
   - kind: calibration
     name: calibration_xs
     inputs: {data: data, predictor: predictor_xs}
@@ -55,6 +71,16 @@ stages:
   - kind: calibration
     name: calibration_s
     inputs: {data: data, predictor: predictor_s}
+    calibration: *cal
+
+  - kind: calibration
+    name: calibration_xs_linear
+    inputs: {data: data, predictor: predictor_xs_linear}
+    calibration: *cal
+
+  - kind: calibration
+    name: calibration_s_linear
+    inputs: {data: data, predictor: predictor_s_linear}
     calibration: *cal
 
   - kind: calibration

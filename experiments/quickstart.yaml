@@ -24,7 +24,8 @@ stages:
     # Table 1's architecture, shrunk: same structure, tiny widths
     model: {d_model: 32, heads: 2, enc_layers: 1, dec_layers: 1, ff_dim: 64, latent_dim: 16,
             latent_hidden: 64, refine_steps: 4, refine_blocks: 2, refine_hidden: 64, time_dim: 16,
-            residual: true, heading_invariant: true}   # future relative to the last frame, heading frame (issue 18)
+            residual: true, heading_invariant: true,   # future as a correction, in the heading frame (issue 18)
+            residual_base: linear}                     # ... to a ridge forecast of the history (sdo/model/linear.py)
     train: {batch_size: 64, learning_rate: 1.0e-3, coarse_steps: 300, refine_train_steps: 200,
             eval_every: 50, patience: 4, checkpoint_every: 50}
 

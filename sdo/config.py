@@ -74,6 +74,9 @@ class DatasetConfig(Strict):
 
 
 # ---------------------------------------------------------------------------------------- predictor
+RIDGE_ALPHAS = (0.1, 1.0, 10.0, 100.0, 1000.0, 10000.0)
+
+
 class PredictorConfig(Strict):
     """Table 1 at full size by default."""
 
@@ -103,6 +106,13 @@ class PredictorConfig(Strict):
     # Off by default so that stored predictors keep their identities; the study specs turn them on.
     residual: bool = False
     heading_invariant: bool = False
+    # what the residual heads correct: the last history frame ("last": a zero head is hold-last) or the
+    # ridge forecast on the history windows, fitted in closed form on the training windows when training
+    # starts and kept fixed (``"linear"``: a zero head is the ridge forecast; sdo/model/linear.py)
+    residual_base: Literal["last", "linear"] = "last"
+    # the "linear" base's penalties (normalised, flattened history; the bias is free): per horizon the
+    # one with the lowest error on windows the fit did not use (sdo.model.linear.select_ridge)
+    residual_ridge_alphas: tuple[Annotated[float, Field(ge=0)], ...] = Field(RIDGE_ALPHAS, min_length=1)
 
     @model_serializer(mode="wrap")
     def _identity_stable(self, handler):
@@ -110,8 +120,9 @@ class PredictorConfig(Strict):
         # stored bundle's config fingerprint and every stored run's key stay what they were
         out = handler(self)
         if isinstance(out, dict):
-            for k in ("residual", "heading_invariant"):
-                if out.get(k) is False:
+            for k, default in (("residual", False), ("heading_invariant", False), ("residual_base", "last"),
+                               ("residual_ridge_alphas", RIDGE_ALPHAS)):
+                if k in out and out[k] == default and type(out[k]) is type(default):
                     out.pop(k, None)
         return out
 
@@ -119,6 +130,8 @@ class PredictorConfig(Strict):
     def _heads_divide(self) -> "PredictorConfig":
         if self.d_model % self.heads:
             raise ValueError(f"heads={self.heads} does not divide d_model={self.d_model}")
+        if self.residual_base != "last" and not self.residual:
+            raise ValueError(f"residual_base={self.residual_base!r} needs residual: true")
         return self
 
 

@@ -127,6 +127,8 @@ def run_pretrain(ctx: RunContext) -> dict:
                                                  "clips": [t.name for t in clips], "n_hist": mcfg.n_hist,
                                                  "n_fut": mcfg.n_fut}, sort_keys=True))
     out = {k: v for k, v in info.items() if isinstance(v, (int, float, bool, str)) or v is None}
+    if info.get("residual_base_choice"):  # the ridge base's penalty per horizon (PredictorConfig.residual_base)
+        out["residual_base_choice"] = info["residual_base_choice"]
     out.update(n_windows=int(len(H)), n_clips=len(clips), params=param_count(mcfg, int(H.shape[2])),
                predictor_params_sha256=bundle.params_sha256)
     return out

@@ -81,6 +81,105 @@ def test_residual_head_at_zero_is_hold_last():
     assert np.allclose(np.asarray(predict(p3, TINY, H)["coarse"]), 0.0, atol=1e-6)
 
 
+def test_linear_residual_base_is_the_ridge_forecast_with_zero_heads():
+    """residual_base: linear -- a predictor whose heads output zero is the ridge forecast fitted on its
+    training windows (the same closed form as the ``linear`` baseline), and training starts there."""
+    import jax
+
+    from sdo.model.linear import fit_ridge_residual, ridge_forecast
+    from sdo.model.train import fixed_params
+
+    cfg = TINY.model_copy(update={"residual": True, "residual_base": "linear", "residual_ridge_alphas": (1.0,)})
+    rng = np.random.default_rng(1)
+    X = np.cumsum(rng.normal(size=(64, 3 + cfg.n_fut, D)), axis=1).astype(np.float32) * 0.1
+    H, Y = X[:, :3], X[:, 3:]
+    fx, choice = fixed_params(H, Y, cfg)
+    assert [c["horizon"] for c in choice] == list(range(1, cfg.n_fut + 1))
+    assert {c["alpha"] for c in choice} == {1.0}
+    W = fit_ridge_residual(H, Y, 1.0)
+    if all(c["towards"] == "hold_last" for c in choice):
+        np.testing.assert_allclose(np.asarray(fx["res_base"]), W, rtol=1e-4, atol=1e-5)
+    W = np.asarray(fx["res_base"], np.float64)
+    ridge = ridge_forecast(W, H, cfg.n_fut)
+    # the heads' unit is the spread of what is left after the ridge forecast, not after hold-last
+    np.testing.assert_allclose(np.asarray(fx["res_scale"]), np.maximum((Y - ridge).std(axis=0), 1e-3), rtol=1e-4)
+    params = {**init_params(cfg, D, seed=3), **fx}
+    out = predict(params, cfg, H)
+    np.testing.assert_allclose(np.asarray(out["coarse"]), ridge, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out["refined"]), ridge, atol=1e-4)
+    # the base is not hold-last: on this random walk the ridge forecast differs from the last frame
+    assert np.abs(ridge - H[:, -1:, :]).max() > 1e-2
+    # other trained weights, heads forced to zero: still the ridge forecast
+    p2 = jax.tree.map(lambda a: a + 0.1, {"coarse": params["coarse"], "refine": params["refine"]})
+    p2["coarse"]["out_proj"] = jax.tree.map(lambda a: a * 0.0, p2["coarse"]["out_proj"])
+    p2["refine"]["out_proj"] = jax.tree.map(lambda a: a * 0.0, p2["refine"]["out_proj"])
+    out2 = predict({**p2, **fx}, cfg, H)
+    np.testing.assert_allclose(np.asarray(out2["coarse"]), ridge, atol=1e-4)
+    # the base needs the residual parameterisation, and the new fields keep old identities at defaults
+    with pytest.raises(ValueError, match="residual_base='linear' needs residual"):
+        PredictorConfig(residual_base="linear")
+    dumped = PredictorConfig(residual=True).model_dump()
+    assert "residual_base" not in dumped and "residual_ridge_alphas" not in dumped
+    assert cfg.model_dump()["residual_base"] == "linear"
+
+
+def test_coarse_early_stopping_keeps_the_base_when_training_only_hurts():
+    """A residual predictor's starting point (zero heads: its base forecast) competes in stage 1's early
+    stopping: trained on noise the held-out loss only rises, and the coarse future stays the base."""
+    from sdo.config import PredictorTrainConfig
+    from sdo.model import train_predictor
+    from sdo.model.train import fixed_params
+
+    cfg = TINY.model_copy(update={"residual": True, "residual_base": "linear"})
+    rng = np.random.default_rng(4)
+    X = np.cumsum(rng.normal(size=(96, 3 + cfg.n_fut, D)), axis=1).astype(np.float32) * 0.1
+    H, Y = X[:64, :3], X[:64, 3:]
+    Hv, Yv = X[64:, :3], X[64:, 3:]
+    Y = Y + rng.normal(size=Y.shape).astype(np.float32)  # training targets are noise around the walk
+    tc = PredictorTrainConfig(batch_size=16, learning_rate=3e-2, weight_decay=0.0, coarse_steps=40,
+                              refine_train_steps=10, eval_every=10, patience=2, checkpoint_every=100)
+    params, info = train_predictor(H, Y, Hv, Yv, cfg, tc, seed=0)
+    fx, _ = fixed_params(H, Y, cfg, Hv, Yv)
+    base = np.asarray(predict({**init_params(cfg, D, seed=0), **fx}, cfg, Hv)["coarse"])
+    got = np.asarray(predict(params, cfg, Hv)["coarse"])
+    losses = [np.mean((got - Yv) ** 2), np.mean((base - Yv) ** 2)]
+    assert info["coarse_stopped_early"] and info["residual_base_choice"]
+    np.testing.assert_allclose(got, base, atol=1e-5)
+    assert losses[0] == pytest.approx(losses[1], rel=1e-4)
+
+
+def test_ridge_selection_per_horizon_and_constant_velocity_weights():
+    """select_ridge: constant velocity in the ridge form is exact on a constant-rate clip, a huge
+    penalty towards it gives it back, and each horizon takes the candidate best on the selection set."""
+    from sdo.model.linear import constant_velocity_weights, ridge_forecast, select_ridge
+
+    clips = [constant_velocity_clip(80, s) for s in range(3)]
+    H, Y, _ = eval_windows(clips, 3, 8)
+    W0 = constant_velocity_weights(3, 8, D, NQ)
+    np.testing.assert_allclose(ridge_forecast(W0, H, 8), constant_velocity(H, 8, NQ, QUAT_BLOCKS), atol=1e-10)
+    W, choice = select_ridge(H[::2], Y[::2], H[1::2], Y[1::2], alphas=(1e9,), nq=NQ)
+    assert all(c["towards"] == "constant_velocity" for c in choice)  # hold-last is far worse here
+    np.testing.assert_allclose(ridge_forecast(W, H, 8), Y, atol=1e-6)
+    # on a random walk, horizon by horizon, the chosen columns are the best candidate's on the selection set
+    rng = np.random.default_rng(2)
+    Xw = np.cumsum(rng.normal(size=(120, 11, D)), axis=1)
+    Hf, Yf, Hs, Ys = Xw[:80, :3], Xw[:80, 3:], Xw[80:, :3], Xw[80:, 3:]
+    alphas = (0.01, 100.0)
+    W, choice = select_ridge(Hf, Yf, Hs, Ys, alphas, nq=NQ)
+    e = ((ridge_forecast(W, Hs, 8) - Ys) ** 2).mean(axis=(0, 2))
+    for m, c in enumerate(choice):
+        assert c["mse"] == pytest.approx(e[m], rel=1e-9)
+    from sdo.model.linear import fit_ridge_residual
+
+    for a in alphas:
+        for W0 in (None, constant_velocity_weights(3, 8, D, NQ)):
+            Wc = fit_ridge_residual(Hf, Yf, a, W0)
+            ec = ((ridge_forecast(Wc, Hs, 8) - Ys) ** 2).mean(axis=(0, 2))
+            assert np.all(e <= ec + 1e-12)
+    with pytest.raises(ValueError, match="alphas"):
+        select_ridge(Hf, Yf, Hs, Ys, (-1.0,), nq=NQ)
+
+
 def test_heading_frame_round_trip_and_invariance():
     qpos, qvel = synthetic_clip(40, 0.3, 1.2)
     x = np.concatenate([qpos, qvel], 1)

@@ -29,6 +29,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from sdo.model.linear import fit_ridge_residual, ridge_forecast
 from sdo.model.train import param_count, predict_chunked
 from sdo.model.windows import (STD_FLOOR, anchor_windows, denormalise, heading_windows, make_windows, normalise,
                                nq_of_state_dim, rotate_yaw, split_windows, window_counts)
@@ -89,29 +90,17 @@ def constant_velocity(H, n_fut: int, nq: int, quat_blocks=((3, 4, 5, 6),)) -> np
 
 
 def fit_linear(H, Y, mean, std, alpha: float = 1.0) -> np.ndarray:
-    """Ridge weights ``W`` (N D + 1, M D): normalised future residual on the normalised history.
-
-    Closed form ``W = (X^T X + alpha I')^{-1} X^T R`` with ``X = [flatten(H_n), 1]``,
-    ``R = flatten(Y_n - H_n[:, -1])``; the bias is not penalised.
-    """
+    """Ridge weights ``W`` (N D + 1, M D): normalised future residual on the normalised history
+    (:func:`sdo.model.linear.fit_ridge_residual` on windows normalised with ``mean, std``)."""
     Hn, Yn = normalise(np.asarray(H, np.float64), mean, std), normalise(np.asarray(Y, np.float64), mean, std)
-    B = len(Hn)
-    if B == 0:
+    if len(Hn) == 0:
         raise ValueError("fit_linear: no windows")
-    X = np.concatenate([Hn.reshape(B, -1), np.ones((B, 1))], axis=1)
-    R = (Yn - Hn[:, -1:, :]).reshape(B, -1)
-    reg = alpha * np.eye(X.shape[1])
-    reg[-1, -1] = 0.0
-    return np.linalg.solve(X.T @ X + reg, X.T @ R)
+    return fit_ridge_residual(Hn, Yn, alpha)
 
 
 def linear_forecast(W, H, mean, std, n_fut: int) -> np.ndarray:
     """Physical future of the ridge model :func:`fit_linear`."""
-    Hn = normalise(np.asarray(H, np.float64), mean, std)
-    B, _, D = Hn.shape
-    X = np.concatenate([Hn.reshape(B, -1), np.ones((B, 1))], axis=1)
-    Yn = Hn[:, -1:, :] + (X @ W).reshape(B, n_fut, D)
-    return denormalise(Yn, mean, std)
+    return denormalise(ridge_forecast(W, normalise(np.asarray(H, np.float64), mean, std), n_fut), mean, std)
 
 
 def model_inputs(H, bundle, off=None) -> tuple[np.ndarray, dict]:
@@ -213,6 +202,8 @@ def model_label(cfg, state_dim: int) -> str:
         base = f"d{cfg.d_model}-L{cfg.enc_layers}/{cfg.dec_layers}-ff{cfg.ff_dim}-z{cfg.latent_dim}-S{cfg.refine_steps}"
     n = param_count(cfg, state_dim)["total"]
     flags = "".join(f"+{f}" for f in ("residual", "heading_invariant") if getattr(cfg, f, False))
+    if getattr(cfg, "residual", False) and getattr(cfg, "residual_base", "last") == "linear":
+        flags += "+ridge_base"
     return f"{base}{flags} ({n / 1e6:.2f}M)"
 
 

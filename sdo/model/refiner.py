@@ -99,17 +99,19 @@ def refine(net: RefineNet, params, C, z, steps: int):
     return x0
 
 
-def refine_future(net: RefineNet, params, C, z, H, cfg: PredictorConfig, scale=None):
+def refine_future(net: RefineNet, params, C, z, H, cfg: PredictorConfig, scale=None, base=None):
     """The refined future ``X_hat`` of Eq. 8 from the coarse future ``C`` (B, M, D).
 
     Without ``cfg.residual`` this is :func:`refine` from ``x_S = C``. With it, the loop runs on the
     residual future ``(C - H[:, -1]) / scale`` (the units the coarse head predicts in) and the last
     history frame is added back: a refiner whose head outputs zero returns ``H[:, -1] + 0.94 (C - H[:, -1])``
     (for S = 20), a shrink towards "hold the last frame" rather than towards the normalised origin.
+    ``base`` (B, M, D): what the residual is taken from instead of the last history frame (the ridge
+    forecast of ``residual_base = "linear"``).
     """
     if not cfg.residual:
         return refine(net, params, C, z, cfg.refine_steps)
-    base = H[:, -1:, :]
+    base = H[:, -1:, :] if base is None else base
     sc = 1.0 if scale is None else scale[None]
     return base + sc * refine(net, params, (C - base) / sc, z, cfg.refine_steps)
 

@@ -32,8 +32,10 @@ import numpy as np
 import optax
 
 from sdo.config import PredictorConfig, PredictorTrainConfig
+from sdo.model.linear import ridge_forecast, ridge_forecast_jnp, select_ridge
 from sdo.model.refiner import RefineNet, init_refiner, refine_future, refine_loss
 from sdo.model.transformer import CoarsePredictor, check_config, coarse_loss, init_coarse
+from sdo.model.windows import nq_of_state_dim
 
 EVAL_TRAIN_MAX = 2048
 EVAL_CHUNK = 512
@@ -46,9 +48,9 @@ def _predict_fn(cfg: PredictorConfig, D: int):
     coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
 
     def f(params, H):
-        sc = params.get("res_scale")
-        C, z = coarse_net.apply({"params": params["coarse"]}, H, sc)
-        X = refine_future(ref_net, params["refine"], C, z, H, cfg, sc)
+        sc, base = params.get("res_scale"), residual_base(params, H, cfg)
+        C, z = coarse_net.apply({"params": params["coarse"]}, H, sc, base)
+        X = refine_future(ref_net, params["refine"], C, z, H, cfg, sc, base)
         return {"z": z, "coarse": C, "refined": X}
 
     return jax.jit(f)
@@ -84,6 +86,14 @@ def predict_chunked(params, cfg: PredictorConfig, H, chunk: int = EVAL_CHUNK) ->
         return {"z": np.zeros((0, cfg.latent_dim), np.float32), "coarse": np.zeros((0, cfg.n_fut, D), np.float32),
                 "refined": np.zeros((0, cfg.n_fut, D), np.float32)}
     return {k: np.concatenate(v) for k, v in outs.items()}
+
+
+def residual_base(fixed: dict, H, cfg: PredictorConfig):
+    """What a residual predictor's heads correct, from its fixed (untrained) parameters ``fixed``:
+    ``None`` (the last history frame) or the ridge forecast of ``res_base`` (``residual_base = "linear"``)."""
+    if cfg.residual and cfg.residual_base == "linear":
+        return ridge_forecast_jnp(fixed["res_base"], H, cfg.n_fut)
+    return None
 
 
 # --------------------------------------------------------------------------------------- bundle
@@ -161,13 +171,16 @@ def init_params(cfg: PredictorConfig, state_dim: int, seed: int):
     p = {"coarse": init_coarse(cfg, state_dim, kc), "refine": init_refiner(cfg, state_dim, kr)}
     if cfg.residual:  # the residual head's unit per (horizon, dim); train_predictor sets it from data
         p["res_scale"] = jnp.ones((cfg.n_fut, state_dim), jnp.float32)
+    if cfg.residual and cfg.residual_base == "linear":  # the ridge base's weights; train_predictor fits them
+        p["res_base"] = jnp.zeros((cfg.n_hist * state_dim + 1, cfg.n_fut * state_dim), jnp.float32)
     return p
 
 
 def param_count(cfg: PredictorConfig, state_dim: int) -> dict:
     """Parameter counts (no allocation): coarse Transformer, refiner, total."""
     shapes = jax.eval_shape(lambda: init_params(cfg, state_dim, 0))
-    n = {k: int(sum(np.prod(x.shape) for x in jax.tree.leaves(v))) for k, v in shapes.items()}
+    n = {k: int(sum(np.prod(x.shape) for x in jax.tree.leaves(v))) for k, v in shapes.items()
+         if k in ("coarse", "refine")}  # trained parameters (res_scale, res_base are fixed from data)
     n["total"] = n["coarse"] + n["refine"]
     return n
 
@@ -184,39 +197,42 @@ def step_fns(cfg: PredictorConfig, tc: PredictorTrainConfig, D: int):
     coarse_net, ref_net = CoarsePredictor(cfg, D), RefineNet(cfg, D)
     opt, opt2 = _optimizer(tc, 1), _optimizer(tc, 2)
 
-    def l1(p, H, Y, sc):
-        C, _ = coarse_net.apply({"params": p}, H, sc)
+    # ``fx``: the fixed (untrained) parameters, {"res_scale": (M, D)} and with the ridge base "res_base"
+    def l1(p, H, Y, fx):
+        C, _ = coarse_net.apply({"params": p}, H, fx["res_scale"], residual_base(fx, H, cfg))
         return coarse_loss(C, Y)
 
-    def l2(pr, pc, H, Y, sc):
-        C, z = coarse_net.apply({"params": pc}, H, sc)
+    def l2(pr, pc, H, Y, fx):
+        base = residual_base(fx, H, cfg)
+        C, z = coarse_net.apply({"params": pc}, H, fx["res_scale"], base)
         C, z = jax.lax.stop_gradient(C), jax.lax.stop_gradient(z)
-        return refine_loss(refine_future(ref_net, pr, C, z, H, cfg, sc), Y)
+        return refine_loss(refine_future(ref_net, pr, C, z, H, cfg, fx["res_scale"], base), Y)
 
     @jax.jit
-    def step1(p, o, H, Y, sc):
-        loss, g = jax.value_and_grad(l1)(p, H, Y, sc)
+    def step1(p, o, H, Y, fx):
+        loss, g = jax.value_and_grad(l1)(p, H, Y, fx)
         u, o = opt.update(g, o, p)
         return optax.apply_updates(p, u), o, loss
 
     @jax.jit
-    def step2(pr, o, pc, H, Y, sc):
-        loss, g = jax.value_and_grad(l2)(pr, pc, H, Y, sc)
+    def step2(pr, o, pc, H, Y, fx):
+        loss, g = jax.value_and_grad(l2)(pr, pc, H, Y, fx)
         u, o = opt2.update(g, o, pr)
         return optax.apply_updates(pr, u), o, loss
 
     @jax.jit
-    def sse(pc, pr, sc, H, Y, w):
+    def sse(pc, pr, fx, H, Y, w):
         """Per-chunk weighted sums of squared error of coarse and refined futures."""
-        C, z = coarse_net.apply({"params": pc}, H, sc)
-        X = refine_future(ref_net, pr, C, z, H, cfg, sc)
+        base = residual_base(fx, H, cfg)
+        C, z = coarse_net.apply({"params": pc}, H, fx["res_scale"], base)
+        X = refine_future(ref_net, pr, C, z, H, cfg, fx["res_scale"], base)
         per_c = jnp.mean((C - Y) ** 2, axis=(1, 2))
         per_r = jnp.mean((X - Y) ** 2, axis=(1, 2))
         return jnp.sum(per_c * w), jnp.sum(per_r * w)
 
     @jax.jit
-    def sse_coarse(pc, sc, H, Y, w):
-        C, _ = coarse_net.apply({"params": pc}, H, sc)
+    def sse_coarse(pc, fx, H, Y, w):
+        C, _ = coarse_net.apply({"params": pc}, H, fx["res_scale"], residual_base(fx, H, cfg))
         return jnp.sum(jnp.mean((C - Y) ** 2, axis=(1, 2)) * w)
 
     return opt, opt2, step1, step2, sse, sse_coarse
@@ -301,8 +317,13 @@ def train_predictor(
     H_rf_eval, Y_rf_eval = H_refine[sub2], Y_refine[sub2]
 
     p0 = init_params(model_cfg, D, seed)
-    # the residual head's fixed unit (not trained; see residual_scale), ones without residual
-    sc = jnp.asarray(residual_scale(H_train, Y_train)) if model_cfg.residual else jnp.ones((model_cfg.n_fut, D))
+    # the ridge base's penalties are chosen on the refiner's windows (cross-fitting keeps them out of
+    # stage 1) and the base refitted on both, else chosen on the held-out windows (no refit: those
+    # windows stay held out)
+    if H_refine is not H_train:
+        fx, base_choice = fixed_params(H_train, Y_train, model_cfg, H_refine, Y_refine, refit=True)
+    else:
+        fx, base_choice = fixed_params(H_train, Y_train, model_cfg, *((H_val, Y_val) if has_val else (None, None)))
     state = {
         "stage": 1, "step": 0,
         "coarse": p0["coarse"], "refine": p0["refine"],
@@ -333,15 +354,15 @@ def train_predictor(
         metrics, hv = {}, None
         if stage == 1:
             metrics["pretrain/coarse_train"] = _eval(sse_coarse, H_tr_eval, Y_tr_eval, EVAL_CHUNK,
-                                                     state["coarse"], sc, refined=False)
+                                                     state["coarse"], fx, refined=False)
             if has_val:
-                hv = _eval(sse_coarse, H_val, Y_val, EVAL_CHUNK, state["coarse"], sc, refined=False)
+                hv = _eval(sse_coarse, H_val, Y_val, EVAL_CHUNK, state["coarse"], fx, refined=False)
                 metrics["pretrain/coarse_heldout"] = hv
         else:
             metrics["pretrain/refine_train"] = _eval(sse, H_rf_eval, Y_rf_eval, EVAL_CHUNK, state["coarse"],
-                                                     state["refine"], sc, refined=True)[1]
+                                                     state["refine"], fx, refined=True)[1]
             if has_val:
-                c, hv = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], sc, refined=True)
+                c, hv = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], fx, refined=True)
                 metrics.update({"pretrain/refine_heldout": hv, "pretrain/heldout_coarse_mse": c,
                                 "pretrain/heldout_refined_mse": hv})
         return metrics, hv
@@ -352,19 +373,26 @@ def train_predictor(
             continue
         key = "coarse" if stage == 1 else "refine"
         if state["step"] == 0 and total > 0:
-            log(gstep(), evaluate(stage)[0])  # the curve's starting point (not used for early stopping)
+            metrics, hv = evaluate(stage)
+            log(gstep(), metrics)  # the curve's starting point
+            if stage == 1 and model_cfg.residual and has_val:
+                # a zero-initialised residual head starts at the base forecast (hold-last or the ridge
+                # forecast): a candidate for early stopping, so the coarse future never ends worse than
+                # its base on the held-out windows. Not for the refiner: a refiner kept at its start
+                # returns the coarse future (E_ref of Eq. 13 would be 0 everywhere).
+                state["best_loss"], state[f"best_{stage}"] = np.float64(hv), state[key]
         while state["step"] < total:
             if should_stop():
                 save()
-                return _params_of(state, sc, model_cfg), {"interrupted": True, "stage": state["stage"], "step": state["step"],
+                return _params_of(state, fx, model_cfg), {"interrupted": True, "stage": state["stage"], "step": state["step"],
                                            "resumed_from": resumed_from}
             Hs, Ys = (H_train, Y_train) if stage == 1 else (H_refine, Y_refine)
             idx = np.random.default_rng([seed, stage, state["step"]]).integers(0, len(Hs), tc.batch_size)
             H, Y = Hs[idx], Ys[idx]
             if stage == 1:
-                state["coarse"], state["opt1"], _ = step1(state["coarse"], state["opt1"], H, Y, sc)
+                state["coarse"], state["opt1"], _ = step1(state["coarse"], state["opt1"], H, Y, fx)
             else:
-                state["refine"], state["opt2"], _ = step2(state["refine"], state["opt2"], state["coarse"], H, Y, sc)
+                state["refine"], state["opt2"], _ = step2(state["refine"], state["opt2"], state["coarse"], H, Y, fx)
             state["step"] += 1
             s = state["step"]
             if s % tc.eval_every == 0 or s == total:
@@ -394,22 +422,57 @@ def train_predictor(
             "coarse_steps_run": int(state["steps_1"]), "refine_steps_run": int(state["steps_2"]),
             "coarse_stopped_early": bool(state["stopped_early_1"]), "refine_stopped_early": bool(state["stopped_early_2"]),
             "wall_s": time.perf_counter() - t0}
+    if base_choice:
+        info["residual_base_choice"] = base_choice
     if has_val:
-        c, r = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], sc, refined=True)
+        c, r = _eval(sse, H_val, Y_val, EVAL_CHUNK, state["coarse"], state["refine"], fx, refined=True)
         info.update({"heldout_coarse_mse": c, "heldout_refined_mse": r})
-    return _params_of(state, sc, model_cfg), info
+    return _params_of(state, fx, model_cfg), info
 
 
-def residual_scale(H, Y) -> np.ndarray:
-    """Per (horizon, dimension) std of the future residual ``Y - H[:, -1]`` over training windows
-    (normalised space), floored at 1e-3: the unit of a residual predictor's head (its output is
-    ``H[:, -1] + scale * head``), so the one-step correction is as well conditioned as the 30-step one."""
-    R = np.asarray(Y, np.float64) - np.asarray(H, np.float64)[:, -1:, :]
+def residual_scale(H, Y, base=None) -> np.ndarray:
+    """Per (horizon, dimension) std of the future residual ``Y - base`` (``base`` the last history frame
+    by default) over training windows (normalised space), floored at 1e-3: the unit of a residual
+    predictor's head (its output is ``base + scale * head``), so the one-step correction is as well
+    conditioned as the 30-step one."""
+    b = np.asarray(H, np.float64)[:, -1:, :] if base is None else np.asarray(base, np.float64)
+    R = np.asarray(Y, np.float64) - b
     return np.maximum(R.std(axis=0), 1e-3).astype(np.float32)
 
 
-def _params_of(state, sc=None, cfg=None) -> dict:
+def fixed_params(H_train, Y_train, cfg: PredictorConfig, H_sel=None, Y_sel=None, refit: bool = False
+                 ) -> tuple[dict, list[dict]]:
+    """The residual predictor's untrained parameters, set from the windows when training starts
+    (deterministic, so a resumed run recomputes them), and the ridge base's per-horizon choice:
+
+    * ``res_base`` (``residual_base = "linear"``): :func:`sdo.model.linear.select_ridge` fitted on the
+      training windows, each horizon's penalty (and whether it shrinks towards hold-last or constant
+      velocity) chosen on ``(H_sel, Y_sel)`` and then refitted on both sets (``refit``; without a
+      selection set the training windows choose, which favours the smallest penalty);
+    * ``res_scale``: the heads' unit, the spread of what the base leaves (:func:`residual_scale`);
+      ones without the residual parameterisation.
+    """
+    M, D = cfg.n_fut, int(np.shape(H_train)[2])
+    if not cfg.residual:
+        return {"res_scale": jnp.ones((M, D), jnp.float32)}, []
+    fx, base, choice = {}, None, []
+    if cfg.residual_base == "linear":
+        try:
+            nq = nq_of_state_dim(D)  # a free root + hinges state: constant velocity is a candidate
+        except ValueError:
+            nq = None
+        if H_sel is None or len(H_sel) == 0:
+            H_sel, Y_sel = H_train, Y_train
+        W, choice = select_ridge(H_train, Y_train, H_sel, Y_sel, cfg.residual_ridge_alphas, nq,
+                                 refit=refit and H_sel is not H_train)
+        base = ridge_forecast(W, H_train, M)
+        fx["res_base"] = jnp.asarray(W, jnp.float32)
+    fx["res_scale"] = jnp.asarray(residual_scale(H_train, Y_train, base))
+    return fx, choice
+
+
+def _params_of(state, fx=None, cfg=None) -> dict:
     out = {"coarse": state["coarse"], "refine": state["refine"]}
     if cfg is not None and cfg.residual:
-        out["res_scale"] = jnp.asarray(sc)
+        out.update(fx)
     return out

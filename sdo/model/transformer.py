@@ -16,7 +16,10 @@ Architecture (sizes from ``PredictorConfig``; Table 1 by default):
 With ``PredictorConfig.residual`` (issue 18) the projection is a zero-initialised *correction* to the
 last history frame, ``C = H[:, -1] + scale * Dense(h)`` (``scale`` (n_fut, D) a fixed per-horizon unit,
 ``sdo.model.train.residual_scale``): a head that outputs zero is exactly "hold the last
-frame", and training starts from that forecast instead of from a random one.
+frame", and training starts from that forecast instead of from a random one. With
+``PredictorConfig.residual_base = "linear"`` the base is the ridge forecast on the history instead of
+the last frame (``base`` (B, n_fut, D), computed by the caller from fixed weights:
+``sdo.model.linear``), so a zero head is that forecast.
 
 The coarse loss is Eq. 7, :func:`coarse_loss`. Dropout is not part of Table 1; a non-zero
 ``PredictorConfig.dropout`` is refused rather than silently ignored.
@@ -105,7 +108,7 @@ class CoarsePredictor(nn.Module):
     state_dim: int
 
     @nn.compact
-    def __call__(self, H, scale=None):
+    def __call__(self, H, scale=None, base=None):
         c = self.cfg
         B = H.shape[0]
         x = nn.Dense(c.d_model, name="in_proj")(H) + sinusoidal(c.n_hist, c.d_model)[None]
@@ -125,7 +128,8 @@ class CoarsePredictor(nn.Module):
         if c.residual:
             zero = nn.initializers.zeros
             delta = nn.Dense(self.state_dim, name="out_proj", kernel_init=zero, bias_init=zero)(h)
-            C = H[:, -1:, :] + (delta if scale is None else delta * scale[None])
+            b = H[:, -1:, :] if base is None else base
+            C = b + (delta if scale is None else delta * scale[None])
         else:
             C = nn.Dense(self.state_dim, name="out_proj")(h)
         return C, z
