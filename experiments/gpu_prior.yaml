@@ -20,16 +20,7 @@ stages:
         validation: [deepmimic/run]
         formal: [walk_turn]
 
-  - kind: pretrain
-    name: predictor_table1
-    inputs: {data: data}
-    seed: 0
-    model: {residual: true, heading_invariant: true, residual_base: linear}   # Table 1 sizes (61.6M parameters)
-    train: &train {batch_size: 256, learning_rate: 2.0e-4, weight_decay: 1.0e-2, coarse_steps: 6000,
-                   refine_train_steps: 1000, refine_learning_rate: 2.0e-5, eval_every: 100, patience: 8,
-                   checkpoint_every: 500}
-    resources: {num_gpus: 1}
-
+  # the right-sized predictor and its calibration first: a call cut short still brings them back
   - kind: pretrain
     name: predictor_right
     inputs: {data: data}
@@ -43,11 +34,21 @@ stages:
     resources: {num_gpus: 1}
 
   - kind: calibration
-    name: calibration_table1
-    inputs: {data: data, predictor: predictor_table1}
+    name: calibration_right
+    inputs: {data: data, predictor: predictor_right}
+    resources: {num_gpus: 1}
+
+  - kind: pretrain
+    name: predictor_table1
+    inputs: {data: data}
+    seed: 0
+    model: {residual: true, heading_invariant: true, residual_base: linear}   # Table 1 sizes (61.6M parameters)
+    train: {batch_size: 256, learning_rate: 2.0e-4, weight_decay: 1.0e-2, coarse_steps: 6000,
+                   refine_train_steps: 1000, refine_learning_rate: 2.0e-5, eval_every: 100, patience: 8,
+                   checkpoint_every: 500}
     resources: {num_gpus: 1}
 
   - kind: calibration
-    name: calibration_right
-    inputs: {data: data, predictor: predictor_right}
+    name: calibration_table1
+    inputs: {data: data, predictor: predictor_table1}
     resources: {num_gpus: 1}
