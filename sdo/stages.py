@@ -116,7 +116,7 @@ def run_pretrain(ctx: RunContext) -> dict:
         ctx.progress(step, tcfg.coarse_steps + tcfg.refine_train_steps)
 
     params, info = train_predictor(H[tr1], Y[tr1], H[ho], Y[ho], mcfg, tcfg, ctx.seed,
-                                   H_refine=H[tr2], Y_refine=Y[tr2],
+                                   H_refine=H[tr2], Y_refine=Y[tr2], H_base=H[tr], Y_base=Y[tr],
                                    checkpoint=ctx.ckpt, log=log, should_stop=ctx.should_stop)
     if info.get("interrupted"):
         raise Interrupted()

@@ -176,6 +176,13 @@ def test_ridge_selection_per_horizon_and_constant_velocity_weights():
             Wc = fit_ridge_residual(Hf, Yf, a, W0)
             ec = ((ridge_forecast(Wc, Hs, 8) - Ys) ** 2).mean(axis=(0, 2))
             assert np.all(e <= ec + 1e-12)
+    # refit_on: the same choice, the weights fitted again on the given windows
+    Hu, Yu = np.concatenate([Hf, Hs]), np.concatenate([Yf, Ys])
+    W2, choice2 = select_ridge(Hf, Yf, Hs, Ys, alphas, nq=NQ, refit_on=(Hu, Yu))
+    assert choice2 == choice
+    c0 = choice[0]
+    W0 = constant_velocity_weights(3, 8, D, NQ) if c0["towards"] == "constant_velocity" else None
+    np.testing.assert_allclose(W2[:, :D], fit_ridge_residual(Hu, Yu, c0["alpha"], W0)[:, :D], rtol=1e-9, atol=1e-12)
     with pytest.raises(ValueError, match="alphas"):
         select_ridge(Hf, Yf, Hs, Ys, (-1.0,), nq=NQ)
 

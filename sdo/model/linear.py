@@ -67,13 +67,13 @@ def constant_velocity_weights(n_hist: int, n_fut: int, D: int, nq: int) -> np.nd
     return W
 
 
-def select_ridge(H_fit, Y_fit, H_sel, Y_sel, alphas, nq: int | None = None, refit: bool = False
+def select_ridge(H_fit, Y_fit, H_sel, Y_sel, alphas, nq: int | None = None, refit_on=None
                  ) -> tuple[np.ndarray, list[dict]]:
     """The ridge base, horizon by horizon: fitted on ``(H_fit, Y_fit)`` for every penalty in ``alphas``,
     shrunk towards hold-last and (with ``nq``) towards constant velocity; for each horizon the
     candidate with the lowest mean squared error on ``(H_sel, Y_sel)`` (windows the fit did not use)
-    gives that horizon's columns of ``W``. With ``refit`` the chosen candidates are fitted again on the
-    fitting and selection windows together (the choice stays; the weights see all the windows).
+    gives that horizon's columns of ``W``. With ``refit_on = (H, Y)`` the chosen candidates are fitted
+    again on those windows (e.g. all the training windows: the choice stays, the weights see more data).
     Returns ``(W, choice)``, ``choice[m] = {"horizon", "towards", "alpha", "mse"}`` (``mse`` on the
     selection windows, before any refit)."""
     Hf, Yf = np.asarray(H_fit, np.float64), np.asarray(Y_fit, np.float64)
@@ -102,10 +102,11 @@ def select_ridge(H_fit, Y_fit, H_sel, Y_sel, alphas, nq: int | None = None, refi
                 best_e[m] = e[m]
                 best_W[:, m * D:(m + 1) * D] = W[:, m * D:(m + 1) * D]
                 choice[m] = {"horizon": int(m + 1), "towards": name, "alpha": a, "mse": float(e[m])}
-    if refit:
-        Xa = np.concatenate([X, Xs])
+    if refit_on is not None:
+        Ha, Ya = np.asarray(refit_on[0], np.float64), np.asarray(refit_on[1], np.float64)
+        Xa = _design(Ha)
         XtX = Xa.T @ Xa
-        XtR = Xa.T @ np.concatenate([(Yf - Hf[:, -1:, :]).reshape(len(Hf), -1), Rs])
+        XtR = Xa.T @ (Ya - Ha[:, -1:, :]).reshape(len(Ha), -1)
         W0s = dict(towards)
         for key in sorted({(c["towards"], c["alpha"]) for c in choice}):
             W = _solve(XtX, XtR, key[1], W0s[key[0]])

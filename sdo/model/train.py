@@ -273,7 +273,7 @@ def _as_windows(H, Y, cfg: PredictorConfig, name: str):
 def train_predictor(
     H_train, Y_train, H_val, Y_val,
     model_cfg: PredictorConfig, train_cfg: PredictorTrainConfig, seed: int, *,
-    H_refine=None, Y_refine=None,
+    H_refine=None, Y_refine=None, H_base=None, Y_base=None,
     checkpoint: Any = None,
     log: Callable[[int, dict], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
@@ -289,6 +289,8 @@ def train_predictor(
     every step; when it returns True the state is checkpointed and ``info["interrupted"]`` is True.
     ``H_refine, Y_refine``: the refiner's own training windows (cross-fitting, see
     ``sdo.model.windows.refine_split``); by default stage 2 trains on ``H_train, Y_train``.
+    ``H_base, Y_base``: the windows a ``residual_base = "linear"`` base is refitted on once its
+    penalties are chosen (e.g. every training window; default: the stage-1 and refiner windows).
     """
     check_config(model_cfg)
     tc = train_cfg
@@ -318,10 +320,14 @@ def train_predictor(
 
     p0 = init_params(model_cfg, D, seed)
     # the ridge base's penalties are chosen on the refiner's windows (cross-fitting keeps them out of
-    # stage 1) and the base refitted on both, else chosen on the held-out windows (no refit: those
-    # windows stay held out)
+    # stage 1) and the base refitted on H_base (default: stage 1's and the refiner's windows), else
+    # chosen on the held-out windows (no refit: those windows stay held out)
     if H_refine is not H_train:
-        fx, base_choice = fixed_params(H_train, Y_train, model_cfg, H_refine, Y_refine, refit=True)
+        if H_base is None:
+            H_base, Y_base = np.concatenate([H_train, H_refine]), np.concatenate([Y_train, Y_refine])
+        else:
+            H_base, Y_base = _as_windows(H_base, Y_base, model_cfg, "base")
+        fx, base_choice = fixed_params(H_train, Y_train, model_cfg, H_refine, Y_refine, (H_base, Y_base))
     else:
         fx, base_choice = fixed_params(H_train, Y_train, model_cfg, *((H_val, Y_val) if has_val else (None, None)))
     state = {
@@ -440,15 +446,15 @@ def residual_scale(H, Y, base=None) -> np.ndarray:
     return np.maximum(R.std(axis=0), 1e-3).astype(np.float32)
 
 
-def fixed_params(H_train, Y_train, cfg: PredictorConfig, H_sel=None, Y_sel=None, refit: bool = False
+def fixed_params(H_train, Y_train, cfg: PredictorConfig, H_sel=None, Y_sel=None, refit_on=None
                  ) -> tuple[dict, list[dict]]:
     """The residual predictor's untrained parameters, set from the windows when training starts
     (deterministic, so a resumed run recomputes them), and the ridge base's per-horizon choice:
 
     * ``res_base`` (``residual_base = "linear"``): :func:`sdo.model.linear.select_ridge` fitted on the
       training windows, each horizon's penalty (and whether it shrinks towards hold-last or constant
-      velocity) chosen on ``(H_sel, Y_sel)`` and then refitted on both sets (``refit``; without a
-      selection set the training windows choose, which favours the smallest penalty);
+      velocity) chosen on ``(H_sel, Y_sel)``, then refitted on ``refit_on = (H, Y)`` when given
+      (without a selection set the training windows choose, which favours the smallest penalty);
     * ``res_scale``: the heads' unit, the spread of what the base leaves (:func:`residual_scale`);
       ones without the residual parameterisation.
     """
@@ -463,8 +469,7 @@ def fixed_params(H_train, Y_train, cfg: PredictorConfig, H_sel=None, Y_sel=None,
             nq = None
         if H_sel is None or len(H_sel) == 0:
             H_sel, Y_sel = H_train, Y_train
-        W, choice = select_ridge(H_train, Y_train, H_sel, Y_sel, cfg.residual_ridge_alphas, nq,
-                                 refit=refit and H_sel is not H_train)
+        W, choice = select_ridge(H_train, Y_train, H_sel, Y_sel, cfg.residual_ridge_alphas, nq, refit_on)
         base = ridge_forecast(W, H_train, M)
         fx["res_base"] = jnp.asarray(W, jnp.float32)
     fx["res_scale"] = jnp.asarray(residual_scale(H_train, Y_train, base))
