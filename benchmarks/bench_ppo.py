@@ -129,6 +129,7 @@ def measure_ours(args) -> dict:
     from sdo.control.train_loop import train_many
 
     env, env_cfg, source = build_setup(args)
+    env.unroll_substeps = bool(getattr(args, "unroll_substeps", False))  # read when the program is traced
     hidden = [16, 16] if args.tiny else [512, 256]
     pc = PPOConfig(num_envs=args.num_envs, num_steps=args.num_steps, num_minibatches=args.num_minibatches,
                    hidden=hidden, checkpoint_every=args.updates, total_timesteps=args.num_envs * args.num_steps * args.updates)
@@ -158,7 +159,8 @@ def measure_ours(args) -> dict:
                     solver_iterations=env_cfg.solver_iterations, ls_iterations=env_cfg.ls_iterations,
                     solver=env_cfg.solver or "model's (Newton)",
                     model=source, nq=env.layout.nq, nv=env.layout.nv, nu=env.action_size,
-                    ncon_pairs=int(env.mj_model.npair), ngeom=int(env.mj_model.ngeom))
+                    ncon_pairs=int(env.mj_model.npair), ngeom=int(env.mj_model.ngeom),
+                    unroll_substeps=env.unroll_substeps, matmul_precision=getattr(args, "matmul_precision", None))
     return dict(out=out, settings=settings, env=env, buffers=env.buffers)
 
 
@@ -259,6 +261,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--backend", choices=["jax", "warp"], default="jax", help="EnvConfig.backend")
     ap.add_argument("--graph-mode", default=None, help="Warp's CUDA graph mode (WARP, WARP_STAGED, WARP_STAGED_EX, NONE)")
     ap.add_argument("--no-physics", action="store_true", help="skip the physics-alone measurement")
+    ap.add_argument("--unroll-substeps", action="store_true",
+                    help="the env's physics substeps written out instead of a lax.scan (ImitationEnv.unroll_substeps)")
+    ap.add_argument("--matmul-precision", default=None, choices=["default", "tensorfloat32", "float32", "bfloat16", "highest"],
+                    help="jax.default_matmul_precision for the PPO program (default: JAX's own)")
     ap.add_argument("--peer-evals", type=int, default=5)
     ap.add_argument("--dataset", type=str, default=None)
     ap.add_argument("--tiny", action="store_true", help="CPU smoke test on the tests' tiny model")
@@ -277,7 +283,11 @@ def main(argv=None) -> dict:
     import jax
 
     dev = jax.devices()[0]
-    ours = measure_ours(args)
+    if args.matmul_precision:
+        with jax.default_matmul_precision(args.matmul_precision):
+            ours = measure_ours(args)
+    else:
+        ours = measure_ours(args)
     b, s = ours["out"]["baseline"], ours["out"]["sdo"]
     result = dict(
         baseline_sps=b["sps"], sdo_sps=s["sps"],
