@@ -242,6 +242,24 @@ def test_failed_runs_reported_and_study_continues(tmp_path):
     assert r.returncode == 1 and " start" not in r.stdout
 
 
+def test_mlflow_artifacts_beside_a_sqlite_db_elsewhere(tmp_path):
+    """--tracking-uri sqlite:///elsewhere/mlflow.db keeps the artifacts in elsewhere/mlruns, not in
+    the working directory (MLflow's own default for a sqlite store is ./mlruns wherever the db is)."""
+    d = workdir(tmp_path / "work")
+    db = tmp_path / "elsewhere" / "mlflow.db"
+    db.parent.mkdir()
+    r = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--only", "predictor", "--tracking-uri", f"sqlite:///{db}")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert not (d / "mlruns").exists() and not (d / "mlflow.db").exists()
+    from mlflow.tracking import MlflowClient
+
+    c = MlflowClient(f"sqlite:///{db}")
+    exp = c.get_experiment_by_name("sdo-test")
+    assert exp.artifact_location == (db.parent / "mlruns").as_uri()
+    logged = [p for p in (db.parent / "mlruns").rglob("*") if p.is_file()]
+    assert any(p.name == "curve.csv" for p in logged), logged
+
+
 def test_missing_stage_function_refused(tmp_path):
     d = workdir(tmp_path)
     r = subprocess.run([sys.executable, "-m", "sdo.orchestrate.cli", "pipeline.yaml", "--executor", "inprocess"],

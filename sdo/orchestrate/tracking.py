@@ -194,8 +194,13 @@ class Tracker:
         self.client = MlflowClient(tracking_uri=self.uri)
         exp = self.client.get_experiment_by_name(self.plan.study.name)
         if exp is None:
+            # MLflow puts a sqlite store's artifacts in ./mlruns of the working directory, wherever the
+            # database is; keep them beside the database instead (for the default ./mlflow.db that is
+            # ./mlruns, as before). An existing experiment keeps the location it was created with.
+            db = sqlite_path(self.uri)
+            loc = (db.parent / "mlruns").as_uri() if db is not None else None
             try:
-                self.exp_id = self.client.create_experiment(self.plan.study.name)
+                self.exp_id = self.client.create_experiment(self.plan.study.name, artifact_location=loc)
             except Exception:  # noqa: BLE001 - created meanwhile by someone else
                 exp = self.client.get_experiment_by_name(self.plan.study.name)
                 if exp is None:
