@@ -39,14 +39,15 @@ def fsync_dir(d: str | os.PathLike) -> None:
         os.close(fd)
 
 
-def atomic_write(path: str | os.PathLike, data: Data, *, durable: bool = False, mode: int | None = None,
+def atomic_write(path: str | os.PathLike, data: Data, *, durable: bool = False, mode: int = FILE_MODE,
                  suffix: str = ".tmp") -> Path:
     """Write ``data`` to ``path`` atomically; returns the path.
 
     ``data``: bytes, text (written as UTF-8) or a function that writes into the open binary file
     (``np.savez``, ``fig.savefig(f, format=...)``). ``durable``: fsync the file and its directory before
-    returning (the run store, datasets, priors). ``mode``: the file's permission bits (``FILE_MODE``:
-    those of a plain ``open()``); None keeps the temp file's private 0o600. ``suffix``: of the temp file."""
+    returning (the run store, datasets, priors). ``mode``: the file's permission bits (default
+    ``FILE_MODE``, those of a plain ``open()``, so run-store files, datasets, priors and reports all get
+    the same; pass 0o600 for a private file). ``suffix``: of the temp file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
@@ -59,8 +60,7 @@ def atomic_write(path: str | os.PathLike, data: Data, *, durable: bool = False, 
             if durable:
                 f.flush()
                 os.fsync(f.fileno())
-        if mode is not None:
-            os.chmod(tmp, mode)
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -77,6 +77,25 @@ def test_metrics_truncate_and_artifact_checksums(tmp_path):
         rd.write_artifact("../x", b"")
 
 
+def test_store_files_get_a_plain_open_s_mode(tmp_path):
+    """Run-store files (status, config, metrics, artifacts, checkpoints) get what open() would give
+    under the umask, like the report's files, not mkstemp's private 0600."""
+    import os
+    import stat
+
+    rd = RunStore(tmp_path).run("k1")
+    rd.init({"kind": "x"})
+    rd.write_artifact("a.bin", b"hello")
+    rd.append_metrics(1, {"loss": 1.0})
+    rd.ckpt.save(1, b"state")
+    umask = os.umask(0)
+    os.umask(umask)
+    files = [p for p in rd.path.rglob("*") if p.is_file()]
+    assert len(files) >= 4
+    for f in files:
+        assert stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask, f
+
+
 def test_status_lifecycle(tmp_path):
     rd = RunStore(tmp_path).run("k2")
     rd.init({"kind": "x"})
