@@ -31,7 +31,7 @@ import pandas as pd
 from analysis import figures as F
 from analysis import tables as T
 from analysis.headline import build_headline, headline_html
-from analysis.stats import compare_family
+from analysis.stats import bootstrap_warning, compare_family
 from sdo.study import CONDITIONS
 
 __all__ = [
@@ -470,6 +470,9 @@ def _fig4_spearman(tables: StudyTables, missing: list[str]) -> list[_Artifact]:
         "horizon, pooled over the validation clips"
         + (" (left) and within each clip (right)" if wi_in is not None else "")
         + "; bands are block-bootstrap 95% CIs.", (sp_in, wi_in), lambda: F.fig_spearman(sp_in, wi_in))]
+    for w in (bootstrap_warning(sp_in, "energy table (pooled)"), bootstrap_warning(wi_in, "energy table (within clip)")):
+        if w:
+            missing.append(f"WARNING: {w}")
     out.append(_table_artifact("table_spearman", "Spearman table (pooled)", "", sp_in,
                                {"rho": ".3f", "ci_low": ".3f", "ci_high": ".3f"}))
     if wi_in is not None:

@@ -39,6 +39,8 @@ import numpy as np
 from scipy import optimize, special, stats
 
 __all__ = [
+    "MIN_BOOTSTRAP_BLOCKS",
+    "bootstrap_warning",
     "PairedResult",
     "FamilyResult",
     "paired_compare",
@@ -648,3 +650,26 @@ def compare_family(comparisons: Any, **kwargs: Any) -> FamilyResult:
     wh, wb = _adj(wp)
     ph, pb = _adj(pp)
     return FamilyResult(names, results, tp, th, tb, wp, wh, wb, pp, ph, pb)
+
+
+# a moving-block bootstrap with fewer blocks than this in some clip repeats most of that clip's windows
+# in every resample, which biases the resampled rho: its interval can miss rho itself (the quickstart's
+# one validation clip, 48 windows in blocks of 30, gave E_lat [0.134, 0.392] around rho 0.105)
+MIN_BOOTSTRAP_BLOCKS = 3
+
+
+def bootstrap_warning(table: Any, what: str) -> str | None:
+    """One line when a Spearman table's (a DataFrame's) block bootstrap had fewer than
+    ``MIN_BOOTSTRAP_BLOCKS`` blocks in some clip (its ``blocks`` column); None otherwise, or when the
+    table has no such column (tables stored before it existed)."""
+    if table is None or "blocks" not in getattr(table, "columns", ()) or not len(table):
+        return None
+    vals = np.asarray(table["blocks"], dtype=float)
+    if not np.isfinite(vals).any():
+        return None
+    b = int(np.nanmin(vals))
+    if b >= MIN_BOOTSTRAP_BLOCKS:
+        return None
+    return (f"{what}: the block bootstrap had only {b} block(s) in a clip (fewer than {MIN_BOOTSTRAP_BLOCKS}); "
+            f"its confidence intervals are unreliable and may not contain rho (more or longer validation clips, "
+            f"or a shorter calibration.bootstrap_block)")

@@ -150,7 +150,7 @@ def run_calibration(ctx: RunContext) -> dict:
 
     from sdo.model.forecast import forecast_summary, forecast_table, model_label  # local: keeps JAX out of the driver
     from sdo.model.windows import clip_groups, window_counts  # local: keeps JAX out of the driver
-    from sdo.prior.analysis import energy_error_tables  # local: keeps JAX out of the driver
+    from sdo.prior.analysis import bootstrap_warning, energy_error_tables  # local: keeps JAX out of the driver
     from sdo.prior.build import build_prior, save_prior  # local: keeps JAX out of the driver
     from sdo.prior.calibrate import calibrate_dataset, save_calibration  # local: keeps JAX out of the driver
     from sdo.prior.sanity import (  # local: keeps JAX out of the driver
@@ -196,6 +196,10 @@ def run_calibration(ctx: RunContext) -> dict:
     val = ds.role("validation")
     table, within = energy_error_tables(val, ds.layout, bundle, cal, ccfg.lambda_ref, ccfg,
                                         names=list(ds.roles["validation"]))
+    energy_warnings = [w for w in (bootstrap_warning(table, "energy table (pooled)"),
+                                   bootstrap_warning(within, "energy table (within clip)")) if w]
+    for w in energy_warnings:
+        logging.getLogger("sdo").warning("calibration: %s", w)
     ctx.write_artifact("spearman.csv", table.to_csv(index=False), log=True)
     ctx.write_artifact("spearman_within.csv", within.to_csv(index=False), log=True)
     ctx.progress(3, 5)
@@ -228,7 +232,7 @@ def run_calibration(ctx: RunContext) -> dict:
     return {"n_windows": int(cal.n_windows), "lat_q50": float(cal.lat_q50), "lat_q95": float(cal.lat_q95),
             "ref_q50": float(cal.ref_q50), "ref_q95": float(cal.ref_q95), "priors": priors,
             "calibration_sha256": shas["cal"], "model": label, "unseen_clips": unseen_names, **unseen,
-            "forecast_summary": summary, "prior_warnings": warnings,
+            "forecast_summary": summary, "prior_warnings": warnings, "energy_warnings": energy_warnings,
             "scale_floor_q": float(ccfg.scale_floor_q), "scale_floor_qd": float(ccfg.scale_floor_qd),
             "prior_sanity": sanity,
             "spearman": json.loads(table.to_json(orient="records")),

@@ -184,3 +184,14 @@ def test_report_has_zero_action_table(tmp_path):
     build_report(tables, tmp_path, study="t", n_boot=200)
     md = (tmp_path / "tables" / "table_zero_action.md").read_text()
     assert "zero_action_return" in md and "formal" in md
+
+
+def test_report_warns_when_the_energy_bootstrap_has_too_few_blocks(tmp_path):
+    st = synth_tables(0)
+    few = dataclasses.replace(st, spearman=st.spearman.assign(blocks=2))
+    res = build_report(few, tmp_path / "few", study="demo", provenance={}, n_boot=NB)
+    assert any(m.startswith("WARNING: energy table (pooled): the block bootstrap had only 2 block(s)") for m in res.missing)
+    assert "only 2 block(s)" in (tmp_path / "few" / "index.html").read_text()
+    enough = dataclasses.replace(st, spearman=st.spearman.assign(blocks=12))
+    res = build_report(enough, tmp_path / "ok", study="demo", provenance={}, n_boot=NB)
+    assert not any("block bootstrap" in m for m in res.missing)

@@ -265,6 +265,15 @@ def test_block_bootstrap_respects_clips_and_blocks():
     t2 = spearman_table({"E": e}, err, 200, 0)
     assert t1["rho"].iloc[0] == t2["rho"].iloc[0]  # the point estimate does not depend on the resampling
     assert t1["ci_low"].iloc[0] <= t1["rho"].iloc[0] <= t1["ci_high"].iloc[0]
+    # clip b (7 windows) is made of 2 blocks of 4: too few, and the table says so
+    assert t1["blocks"].iloc[0] == 2 and t2["blocks"].iloc[0] == 17
+    from analysis.stats import bootstrap_warning
+
+    w = bootstrap_warning(t1, "energy table")
+    assert w is not None and "only 2 block(s)" in w
+    assert bootstrap_warning(t2, "energy table") is None
+    assert bootstrap_warning(spearman_table({"E": e}, err, 50, 0, groups=groups, block=2), "x") is None  # 4 and 5 blocks
+    assert bootstrap_warning(t1.drop(columns="blocks"), "x") is None  # a table stored before the column existed
 
 
 def test_roles_refuse_calibration_on_formal_clips():

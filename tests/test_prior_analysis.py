@@ -31,7 +31,7 @@ def test_spearman_table_planted_monotone_relation():
     e = rng.exponential(size=n)
     errors = {1: np.exp(e) + 3.0, 5: rng.normal(size=n), 15: -e}
     t = spearman_table({"E_a": e, "E_b": rng.normal(size=n)}, errors, n_boot=200, seed=1)
-    assert list(t.columns) == ["horizon", "energy", "rho", "ci_low", "ci_high", "n"] and len(t) == 6
+    assert list(t.columns) == ["horizon", "energy", "rho", "ci_low", "ci_high", "n", "blocks"] and len(t) == 6
     row = t[(t.horizon == 1) & (t.energy == "E_a")].iloc[0]
     assert row.rho == pytest.approx(1.0) and row.ci_low == pytest.approx(1.0) and row.n == n
     assert t[(t.horizon == 15) & (t.energy == "E_a")].rho.iloc[0] == pytest.approx(-1.0)

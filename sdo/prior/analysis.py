@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 from scipy.stats import rankdata
 
+from analysis.stats import MIN_BOOTSTRAP_BLOCKS, bootstrap_warning  # noqa: F401 - re-exported
 from sdo import energy
 from sdo.config import CalibrationConfig
 from sdo.model.forecast import eval_windows, predictor_forecast
@@ -34,7 +35,8 @@ from sdo.model.windows import clip_states
 from sdo.prior.calibrate import Calibration
 from sdo.reward import quat_angle
 
-COLUMNS = ["horizon", "energy", "rho", "ci_low", "ci_high", "n"]
+COLUMNS = ["horizon", "energy", "rho", "ci_low", "ci_high", "n", "blocks"]
+
 
 
 def composite_error(pred, true, nq: int, quat_blocks, pos_idx, s_q, s_qd):
@@ -91,6 +93,13 @@ def block_bootstrap_indices(groups, n_boot: int, block: int, seed: int) -> np.nd
     return np.concatenate(cols, axis=1)
 
 
+def bootstrap_blocks(groups, block: int) -> int:
+    """The fewest blocks any clip's resample is made of (:func:`block_bootstrap_indices`)."""
+    groups = np.asarray(groups)
+    counts = [int(np.sum(groups == g)) for g in dict.fromkeys(groups.tolist())]
+    return min(int(np.ceil(n / min(block, n))) for n in counts)
+
+
 def spearman_table(
     energies: Mapping[str, np.ndarray], errors: Mapping[int, np.ndarray], n_boot: int = 1000, seed: int = 0,
     level: float = 0.95, chunk: int = 100, groups=None, block: int = 1,
@@ -100,7 +109,8 @@ def spearman_table(
     ``energies``: name -> (n,) per-window energy; ``errors``: horizon -> (n,) per-window error.
     Without ``groups`` the CI resamples windows independently; with ``groups`` (clip label per window,
     windows in clip order) it is the block bootstrap of :func:`block_bootstrap_indices` with ``block``.
-    Returns a DataFrame with columns ``horizon, energy, rho, ci_low, ci_high, n``.
+    Returns a DataFrame with columns ``horizon, energy, rho, ci_low, ci_high, n, blocks`` (``blocks``:
+    the fewest blocks of any clip's resample, :func:`bootstrap_blocks`; ``n`` for the per-window one).
     """
     ns = {len(np.asarray(v)) for v in list(energies.values()) + list(errors.values())}
     if len(ns) != 1:
@@ -112,10 +122,12 @@ def spearman_table(
         raise ValueError(f"spearman_table: n_boot must be >= 1, got {n_boot}")
     if groups is None:
         idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
+        blocks = n
     else:
         if len(groups) != n:
             raise ValueError(f"spearman_table: {len(groups)} group labels for {n} windows")
         idx = block_bootstrap_indices(groups, n_boot, block, seed)
+        blocks = bootstrap_blocks(groups, block)
     rows = []
     for h in sorted(errors):
         err = np.asarray(errors[h], np.float64)
@@ -127,7 +139,7 @@ def spearman_table(
             boots = boots[np.isfinite(boots)]
             lo, hi = (np.quantile(boots, [(1 - level) / 2, (1 + level) / 2]) if len(boots) else (np.nan, np.nan))
             rows.append({"horizon": int(h), "energy": name, "rho": rho, "ci_low": float(lo), "ci_high": float(hi),
-                         "n": int(n)})
+                         "n": int(n), "blocks": int(blocks)})
     return pd.DataFrame(rows, columns=COLUMNS)
 
 
