@@ -37,8 +37,13 @@ stages:
   - kind: validation
     name: validation
     inputs: {data: data, calibration: calibration}
+    # Small steps around a near-deterministic policy: at this batch (512 transitions an update) larger
+    # learning rates or Table 4's action std 0.2 move the mean torque away from zero faster than they
+    # teach anything, so policies fall below zero torque, and std 0.2 keeps the sampled states so far
+    # from the prior's targets that the sdo bonus is ~1e-15 (reports/bench/learning_curve_cpu/)
     ppo: &ppo {total_timesteps: 4096, num_envs: 16, num_steps: 32, num_minibatches: 4,
-               update_epochs: 2, hidden: [64, 64], learning_rate: 3.0e-4, checkpoint_every: 2}
+               update_epochs: 4, hidden: [64, 64], learning_rate: 3.0e-5, action_std: 0.05,
+               checkpoint_every: 2}
     env: &env {episode_steps: 200}
     eval: &eval {num_envs: 8, steps: 200}
     grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [0.5, 1.0]}
