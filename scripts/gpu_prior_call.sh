@@ -3,6 +3,7 @@
 # right-sized one, each with its calibration stage) in-process without MLflow, then the store packed
 # for collecting here. Carry [".whl"] (scripts/gpu_wheels.sh); the dataset is tracked.
 #   bash scripts/gpu_prior_call.sh        -> $OUT/run.log, $OUT/gpu.txt, $OUT/store.tar.gz
+#   PRIOR_ONLY=calibration_right bash scripts/gpu_prior_call.sh   (only that stage and what it needs)
 # The store leaves out checkpoints and the Table 1 weights (~250 MB, more than a call brings back);
 # the right-sized predictor's weights (~1.3 MB) come back. Then, here:
 #   mkdir -p /tmp/g18 && tar -xzf OUT/store.tar.gz -C /tmp/g18
@@ -14,7 +15,7 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/gpu
 STORE=/tmp/g18
 mkdir -p $STORE
 timeout "${PRIOR_TIMEOUT:-520}" python3 -m sdo.orchestrate.cli experiments/gpu_prior.yaml --executor inprocess \
-  --store $STORE/runs --no-mlflow --no-report 2>&1 | grep -v "Failed to import" | tee "$OUT/run.log" | tail -25
+  --store $STORE/runs --no-mlflow --no-report ${PRIOR_ONLY:+--only $PRIOR_ONLY} 2>&1 | grep -v "Failed to import" | tee "$OUT/run.log" | tail -25
 # the Table 1 predictor's weights are the only large file; keep every other artifact
 big=$(find $STORE/runs -name predictor.msgpack -size +20M -printf '%P\n' | sed 's|^|--exclude=runs/|')
 tar -czf "$OUT/store.tar.gz" -C $STORE --exclude='*/checkpoints' $big runs
