@@ -17,7 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from sdo.io import FILE_MODE, atomic_write
+from sdo.io import atomic_write
 from sdo.study import CONDITIONS, SWEPT, SWEPT_SYMBOLS
 
 __all__ = [
@@ -427,6 +427,6 @@ def save_figure(fig: Figure, path_stem: str | os.PathLike, formats: Sequence[str
         target = stem.with_suffix("." + fmt)
         meta = {"CreationDate": None} if fmt == "pdf" else None
         atomic_write(target, lambda f, fmt=fmt, meta=meta: fig.savefig(f, format=fmt, dpi=dpi, metadata=meta),
-                     mode=FILE_MODE, suffix="." + fmt)
+                     suffix="." + fmt)
         out.append(target)
     return out

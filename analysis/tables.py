@@ -9,7 +9,7 @@ from typing import Any, Mapping
 import numpy as np
 import pandas as pd
 
-from sdo.io import FILE_MODE, atomic_write
+from sdo.io import atomic_write
 
 __all__ = [
     "table3_roles",
@@ -31,7 +31,7 @@ ROLE_TEXT = {
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """Write text to ``path`` atomically, readable as a plain ``open()`` would leave it (``sdo.io``)."""
-    return atomic_write(path, text, mode=FILE_MODE)
+    return atomic_write(path, text)
 
 
 def _cell(v: Any) -> str:

@@ -19,7 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from sdo.io import FILE_MODE, atomic_write
+from sdo.io import atomic_write
 
 
 def main(argv=None) -> int:
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
 
     out = Path(a.out or f"reports/bench/predictor_{a.device}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(out, json.dumps(res, indent=1) + "\n", mode=FILE_MODE)
+    atomic_write(out, json.dumps(res, indent=1) + "\n")
     print(f"wrote {out}")
     return 0
 

@@ -38,7 +38,6 @@ from sdo.reward import quat_angle
 COLUMNS = ["horizon", "energy", "rho", "ci_low", "ci_high", "n", "blocks"]
 
 
-
 def composite_error(pred, true, nq: int, quat_blocks, pos_idx, s_q, s_qd):
     """Composite error (module docstring) of states (..., nq+nv); returns shape ``pred.shape[:-1]``."""
     pred, true = np.asarray(pred, np.float64), np.asarray(true, np.float64)
