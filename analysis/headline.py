@@ -93,9 +93,66 @@ def _t_ci(d: np.ndarray, alpha: float = 0.05) -> tuple[float | None, float | Non
     return float(np.mean(d) - t * se), float(np.mean(d) + t * se), p
 
 
-def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) -> Headline:
+def _kinds(df: pd.DataFrame) -> pd.Series:
+    """Each row's stage kind as a string (a row without one: its stage's name, as the report reads it)."""
+    stage = df["stage"] if "stage" in df.columns else pd.Series(np.nan, index=df.index)
+    kind = df["kind"] if "kind" in df.columns else pd.Series(np.nan, index=df.index)
+    return kind.where(kind.notna(), stage).astype(str)
+
+
+def formal_stages(runs: pd.DataFrame | None, stages: pd.DataFrame | None = None) -> list[str]:
+    """Names of the stages of kind ``formal`` in ``runs`` and in the plan's ``stages`` table: the one
+    named ``formal`` first (the paper's study), then in the plan's order, then by name."""
+    found: set[str] = set()
+    plan: list[str] = []
+    for df in (stages, runs):
+        if df is None or not len(df) or "stage" not in df.columns:
+            continue
+        found |= set(df.loc[_kinds(df) == "formal", "stage"].astype(str))
+    if stages is not None and len(stages) and "stage" in stages.columns:
+        plan = list(dict.fromkeys(stages["stage"].astype(str)))
+    pos = {s: i for i, s in enumerate(plan)}
+    return sorted(found, key=lambda s: (s != "formal", pos.get(s, len(pos)), s))
+
+
+def _paired_line(rows: pd.DataFrame, stage: str, source: Mapping[str, Any] | None) -> tuple[str, int]:
+    """One stage's paired result line (sdo - baseline, eval return) and its number of pairs; ``source``
+    is the report's paired statistics of that stage (``paired.json`` / ``paired_<stage>.json``), whose
+    CI and p are quoted when they are of the same pairs."""
+    got = _paired(rows) if len(rows) else None
+    if got is None:
+        label = "" if stage == "formal" else f" ({stage})"
+        return f"paired result{label}: not available (no finished baseline/sdo pair in the {stage} stage)", 0
+    b, t, _ = got
+    d = t - b
+    n_pairs = len(d)
+    comp = ((source or {}).get("comparisons") or {}).get("return") if source and source.get("available") else None
+    if comp and comp.get("n") == n_pairs:
+        lo, hi, p = comp.get("ci_low"), comp.get("ci_high"), comp.get("t_pvalue")
+    else:
+        lo, hi, p = _t_ci(d)
+    rel = 100.0 * float(np.mean(d)) / abs(float(np.mean(b))) if np.mean(b) != 0 else None
+    ln = (f"paired result ({stage}, sdo - baseline, eval return, {n_pairs} seeds): mean diff "
+          f"{np.mean(d):+.4g}" + (f" ({rel:+.2f} %)" if rel is not None else ""))
+    if lo is not None and hi is not None:
+        ln += f", 95 % CI [{lo:+.4g}, {hi:+.4g}]"
+    if p is not None:
+        ln += f", t p = {p:.3g}"
+    ln += f"; seeds up {int(np.sum(d > 0))}/{n_pairs}"
+    if np.sum(d == 0):
+        ln += f" ({int(np.sum(d == 0))} identical)"
+    return ln, n_pairs
+
+
+def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
+                   paired_stages: Mapping[str, Mapping[str, Any]] | None = None) -> Headline:
     """The headline of a study from its tables (``paired``: the report's ``paired.json``, when built,
-    so that the page and the headline quote the same numbers)."""
+    so that the page and the headline quote the same numbers; ``paired_stages``: per stage name, the
+    ``paired_<stage>.json`` of each further formal-kind stage).
+
+    The paired result line is that of the stage named ``formal`` where there is one, else of the first
+    formal-kind stage (:func:`formal_stages`); every further formal-kind stage gets a line of its own
+    (``paired result (<stage>, ...)``). Stages are never pooled."""
     lines: list[str] = [f"{study}: what this run found"]
     per_stage: dict[str, list[str]] = {}
     warnings: list[str] = []
@@ -108,6 +165,7 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) 
             per_stage.setdefault(str(row["stage"]), []).append(ln)
         lines.append("stages: " + "; ".join(parts))
     runs = tables.runs if tables.runs is not None else pd.DataFrame()
+    fstages = formal_stages(runs, st)  # of every run, finished or not: a stage with none finished says so
     if len(runs) and "eval_return" in runs.columns:
         runs = runs.copy()
         runs["eval_return"] = pd.to_numeric(runs["eval_return"], errors="coerce")
@@ -115,36 +173,27 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) 
         if "status" in runs.columns:
             ok &= runs["status"].astype(str).str.lower().eq("done") | runs["status"].isna()
         runs = runs[ok]
-    kinds = runs["kind"].astype(str) if "kind" in runs.columns else pd.Series(dtype=str)
+    if len(runs) and "stage" in runs.columns:
+        runs = runs.assign(kind=_kinds(runs), stage=runs["stage"].astype(str))
 
-    # ---- the paired formal result
-    formal = runs[kinds == "formal"] if len(runs) else runs
-    fstage = str(formal["stage"].iloc[0]) if len(formal) else "formal"
-    got = _paired(formal) if len(formal) else None
+    # ---- the paired formal result: the stage named formal (else the first formal-kind one), then the others
+    fstage = fstages[0] if fstages else "formal"
+    paired_stages = dict(paired_stages or {})
+
+    def rows_of(stage: str) -> pd.DataFrame:
+        if not len(runs) or not {"stage", "kind"} <= set(runs.columns):
+            return runs.iloc[0:0]
+        return runs[(runs["kind"] == "formal") & (runs["stage"] == stage)]
+
+    formal = rows_of(fstage)
     n_pairs = 0
-    if got is None:
-        ln = "paired result: not available (no finished baseline/sdo pair in the formal stage)"
-    else:
-        b, t, seeds = got
-        d = t - b
-        n_pairs = len(d)
-        comp = ((paired or {}).get("comparisons") or {}).get("return") if paired and paired.get("available") else None
-        if comp and comp.get("n") == n_pairs:
-            lo, hi, p = comp.get("ci_low"), comp.get("ci_high"), comp.get("t_pvalue")
-        else:
-            lo, hi, p = _t_ci(d)
-        rel = 100.0 * float(np.mean(d)) / abs(float(np.mean(b))) if np.mean(b) != 0 else None
-        ln = (f"paired result ({fstage}, sdo - baseline, eval return, {n_pairs} seeds): mean diff "
-              f"{np.mean(d):+.4g}" + (f" ({rel:+.2f} %)" if rel is not None else ""))
-        if lo is not None and hi is not None:
-            ln += f", 95 % CI [{lo:+.4g}, {hi:+.4g}]"
-        if p is not None:
-            ln += f", t p = {p:.3g}"
-        ln += f"; seeds up {int(np.sum(d > 0))}/{n_pairs}"
-        if np.sum(d == 0):
-            ln += f" ({int(np.sum(d == 0))} identical)"
-    lines.append(ln)
-    per_stage.setdefault(fstage, []).append(ln)
+    for stage in fstages or [fstage]:
+        src = paired_stages[stage] if stage in paired_stages else (paired if stage == fstage else None)
+        ln, n = _paired_line(rows_of(stage), stage, src)
+        if stage == fstage:
+            n_pairs = n
+        lines.append(ln)
+        per_stage.setdefault(stage, []).append(ln)
 
     # ---- policies against zero torque, per stage and condition
     zparts = []
@@ -161,7 +210,8 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None) 
             zparts.append(part)
             per_stage.setdefault(str(stage), []).append(f"policies vs zero torque: {part}")
             if str(g["kind"].iloc[0]) == "formal" and np.min(ratio) < LEARNED_RATIO:
-                below.append(f"{cond} {np.min(ratio):.2f}x")
+                # with several formal-kind stages, say whose policies these are
+                below.append(f"{stage + ' ' if len(fstages) > 1 else ''}{cond} {np.min(ratio):.2f}x")
     if zparts:
         lines.append("policies vs zero torque (eval return ratio): " + "; ".join(zparts))
     if below:

@@ -7,6 +7,11 @@ engine or JAX.  Anything missing — no runs, half-finished runs, a stage not
 run yet, no Spearman table — is listed in ``ReportResult.missing`` and on the index page, and the rest is
 built.
 
+The stage named ``formal`` (the paper's study) gives ``paired.json``, Fig. 6 and ``table5_*``; every
+further stage of kind ``formal`` (e.g. a powered study at a smaller budget) gets a section of its own:
+``paired_<stage>.json``, ``table5_<stage>_<metric>`` and a power table ``table_power_<stage>``. Stages
+are never pooled.
+
 Staleness: ``manifest.json`` records, for every figure and table, the sha256 of its input data and the
 code version (hash of this package's source + matplotlib version).  An artifact whose inputs and code are
 unchanged and whose files exist is not rebuilt; one whose inputs changed is rebuilt.
@@ -30,8 +35,8 @@ import pandas as pd
 
 from analysis import figures as F
 from analysis import tables as T
-from analysis.headline import build_headline, headline_html
-from analysis.stats import bootstrap_warning, compare_family
+from analysis.headline import PAPER, build_headline, formal_stages, headline_html
+from analysis.stats import bootstrap_warning, compare_family, min_detectable_dz, n_required, paired_t_power
 from sdo.study import CONDITIONS
 
 __all__ = [
@@ -47,6 +52,8 @@ COMPLETE_STATUSES = frozenset({"done"})  # the engine's one finished status (sdo
 RUN_COLUMNS = ["stage", "kind", "condition", "seed", "run_key", "status", "total_timesteps", "eval_return",
                "eval_episode_length", *F.SWEEP_PARAMS]
 FAMILY = {"return": "eval_return", "episode_length": "eval_episode_length"}
+PRIMARY = "return"  # the primary endpoint of a formal-kind stage (its power analysis is of this one)
+POWER = 0.8  # the power the power tables are read at
 
 
 class NothingToReport(LookupError):
@@ -130,6 +137,8 @@ class ReportResult:
     files: dict[str, list[str]]
     paired: dict | None = None
     headline: Any = None  # analysis.headline.Headline
+    # per further formal-kind stage (not the one named formal): its paired_<stage>.json
+    paired_stages: dict[str, dict] = field(default_factory=dict)
     # set when the new build was put aside because it lacks what the report it would replace has
     kept_previous: Path | None = None
 
@@ -247,9 +256,18 @@ def _run_name(r: pd.Series) -> str:
     return f"{r['stage']}/{r['condition']}/seed={seed}"
 
 
+def _slug(stage: Any) -> str:
+    """A stage name as it appears in file and artifact names."""
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in str(stage))
+
+
 def _check_stage(runs: pd.DataFrame, kind: str, missing: list[str]) -> pd.DataFrame:
     """Complete runs of ``kind``; records what is missing (no runs, unfinished runs, no eval)."""
-    rows = _stage_rows(runs, kind)
+    return _check_rows(_stage_rows(runs, kind), kind, missing)
+
+
+def _check_rows(rows: pd.DataFrame, kind: str, missing: list[str]) -> pd.DataFrame:
+    """The complete runs among ``rows`` (the runs of stage ``kind``); records what is missing."""
     if rows.empty:
         missing.append(f"{kind} stage: no runs recorded")
         return rows
@@ -397,9 +415,16 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
     artifacts += _table_forecast_baselines(tables, missing)
     artifacts += _table_prior_sanity(tables, missing)
     artifacts += _fig5_diagnostic(runs, curves, missing)
-    formal_artifacts, paired = _formal(runs, missing, n_boot=n_boot, seed=seed, alpha=alpha)
+    # the stage named formal, then every further formal-kind stage on its own (never pooled with it)
+    others = [s_ for s_ in formal_stages(runs, tables.stages) if s_ != "formal"]
+    formal_artifacts, paired = _formal(runs[~runs["stage"].astype(str).isin(others)], missing, n_boot=n_boot,
+                                       seed=seed, alpha=alpha)
     artifacts += formal_artifacts
     T.atomic_write_text(out / "paired.json", _dump_json(paired))
+    sections = _formal_sections(runs, others, missing, n_boot=n_boot, seed=seed, alpha=alpha)
+    for sec in sections:
+        artifacts += sec.artifacts
+    _write_section_json(out, sections)
     artifacts += _training_curves(curves)
     artifacts += _table_zero_action(runs, missing)
     artifacts += _table3_roles(tables, missing)
@@ -408,14 +433,16 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
     files, built, skipped = _build_stale(artifacts, out, force, missing, study, provenance)
 
 
-    head = build_headline(tables, study, paired)
+    paired_stages = {sec.stage: sec.paired for sec in sections}
+    head = build_headline(tables, study, paired, paired_stages)
     T.atomic_write_text(out / "headline.txt", head.text())
     if tables.stages is not None and len(tables.stages):
         T.atomic_write_text(out / "stages.csv", tables.stages.to_csv(index=False))
     index = out / "index.html"
-    T.atomic_write_text(index, _render_index(study, artifacts, files, missing, paired, provenance, runs, head))
+    T.atomic_write_text(index, _render_index(study, artifacts, files, missing, paired, provenance, runs, head,
+                                             sections=sections))
     return ReportResult(out_dir=out, index_html=index, built=built, skipped=skipped, missing=missing,
-                        files=files, paired=paired, headline=head)
+                        files=files, paired=paired, headline=head, paired_stages=paired_stages)
 
 
 def _curves(tables: StudyTables, missing: list[str]) -> pd.DataFrame | None:
@@ -544,7 +571,7 @@ def _formal(runs: pd.DataFrame, missing: list[str], *, n_boot: int, seed: int,
     artifacts: list[_Artifact] = []
     paired: dict | None = None
     if not formal.empty:
-        formal_in = canonical_order(_coerce_seed(formal[["stage", "condition", "seed", "eval_return", "eval_episode_length"]]))
+        formal_in = _paired_input(formal)
         _note_unpaired(formal_in, missing)
         if set(formal_in.loc[formal_in["condition"] == "baseline", "seed"]) \
                 & set(formal_in.loc[formal_in["condition"] == "sdo", "seed"]):
@@ -553,26 +580,9 @@ def _formal(runs: pd.DataFrame, missing: list[str], *, n_boot: int, seed: int,
                 "(a) deterministic MimicReward return with the SDO bonus disabled, (b) episode length; a line "
                 "joins the two runs of each seed, diamonds show condition means.",
                 (formal_in,), lambda: F.fig_paired(formal_in)))
-        family = {}
-        for name, col in FAMILY.items():
-            wide = F.paired_wide(formal_in, col)
-            if len(wide) == 0:
-                missing.append(f"formal stage: no paired {col} values")
-                continue
-            artifacts.append(_table_artifact(
-                f"table5_{name}", f"Table 5 — paired {name.replace('_', ' ')}",
-                "Per-seed paired deterministic evaluation (β_eval = 0) with the mean row; relative difference "
-                "of the mean row is mean(d)/|mean(baseline)|.", T.table5_paired(wide),
-                {"baseline": ".4f", "sdo": ".4f", "difference": "+.4f", "relative_difference_pct": "+.3f"}))
-            if len(wide) < 2:
-                missing.append(f"formal stage: only {len(wide)} paired seed(s) for {col}; statistics need 2")
-                continue
-            family[name] = (wide["baseline"].to_numpy(float), wide["sdo"].to_numpy(float), list(wide.index))
-        if family:
-            fam = compare_family({k: v[:2] for k, v in family.items()}, alpha=alpha, n_boot=n_boot, seed=seed)
-            paired = fam.to_dict()
-            for k, v in family.items():
-                paired["comparisons"][k]["seeds"] = [x.item() if isinstance(x, np.generic) else x for x in v[2]]
+        tabs, family = _paired_tables(formal_in, "formal", "table5", "Table 5", missing)
+        artifacts += tabs
+        paired = _family_stats(family, n_boot=n_boot, seed=seed, alpha=alpha)
     if paired is None:
         paired = {"available": False, "reason": "no formal baseline/sdo pairs (see missing)"}
     else:
@@ -580,18 +590,151 @@ def _formal(runs: pd.DataFrame, missing: list[str], *, n_boot: int, seed: int,
     return artifacts, paired
 
 
-def _note_unpaired(formal_in: pd.DataFrame, missing: list[str]) -> None:
-    """A condition with no finished formal run, and each seed finished in one condition only."""
+def _paired_input(rows: pd.DataFrame) -> pd.DataFrame:
+    cols = ["stage", "condition", "seed", "eval_return", "eval_episode_length"]
+    return canonical_order(_coerce_seed(rows[cols]))
+
+
+def _paired_tables(stage_in: pd.DataFrame, stage: str, prefix: str, title: str, missing: list[str]
+                   ) -> tuple[list[_Artifact], dict[str, tuple[np.ndarray, np.ndarray, list]]]:
+    """Table 5 (``<prefix>_<metric>``) per metric of the family and the pairs the statistics need
+    (metric -> (baseline, sdo, seeds)); a metric without pairs or with one pair only goes to ``missing``."""
+    artifacts: list[_Artifact] = []
+    family: dict[str, tuple[np.ndarray, np.ndarray, list]] = {}
+    for name, col in FAMILY.items():
+        wide = F.paired_wide(stage_in, col)
+        if len(wide) == 0:
+            missing.append(f"{stage} stage: no paired {col} values")
+            continue
+        artifacts.append(_table_artifact(
+            f"{prefix}_{name}", f"{title} — paired {name.replace('_', ' ')}",
+            "Per-seed paired deterministic evaluation (β_eval = 0) with the mean row; relative difference "
+            "of the mean row is mean(d)/|mean(baseline)|.", T.table5_paired(wide),
+            {"baseline": ".4f", "sdo": ".4f", "difference": "+.4f", "relative_difference_pct": "+.3f"}))
+        if len(wide) < 2:
+            missing.append(f"{stage} stage: only {len(wide)} paired seed(s) for {col}; statistics need 2")
+            continue
+        family[name] = (wide["baseline"].to_numpy(float), wide["sdo"].to_numpy(float), list(wide.index))
+    return artifacts, family
+
+
+def _family_stats(family: Mapping[str, tuple[np.ndarray, np.ndarray, list]], *, n_boot: int, seed: int,
+                  alpha: float) -> dict | None:
+    """:func:`compare_family` over the family (Holm and BH across it) with each comparison's seeds; None
+    where no metric has two pairs."""
+    if not family:
+        return None
+    fam = compare_family({k: v[:2] for k, v in family.items()}, alpha=alpha, n_boot=n_boot, seed=seed)
+    paired = fam.to_dict()
+    for k, v in family.items():
+        paired["comparisons"][k]["seeds"] = [x.item() if isinstance(x, np.generic) else x for x in v[2]]
+    return paired
+
+
+def _note_unpaired(formal_in: pd.DataFrame, missing: list[str], stage: str = "formal") -> None:
+    """A condition with no finished run of ``stage``, and each seed finished in one condition only."""
     conds = set(formal_in["condition"])
     for c in ("baseline", "sdo"):
         if c not in conds:
-            missing.append(f"formal stage: no finished {c} run")
+            missing.append(f"{stage} stage: no finished {c} run")
     b_seeds = set(formal_in.loc[formal_in["condition"] == "baseline", "seed"])
     t_seeds = set(formal_in.loc[formal_in["condition"] == "sdo", "seed"])
     for s in sorted(b_seeds ^ t_seeds, key=str):
         has = "baseline" if s in b_seeds else "sdo"
         other = "sdo" if has == "baseline" else "baseline"
-        missing.append(f"formal stage: seed {s} has a finished {has} run but no finished {other} run (unpaired)")
+        missing.append(f"{stage} stage: seed {s} has a finished {has} run but no finished {other} run (unpaired)")
+
+
+# ------------------------------------------------------------------------- further formal-kind stages
+@dataclass
+class _Section:
+    """A formal-kind stage other than the one named formal: its artifacts and ``paired_<slug>.json``."""
+    stage: str
+    slug: str
+    paired: dict
+    artifacts: list[_Artifact] = field(default_factory=list)
+
+
+def power_summary(n: int, dz_observed: float | None, *, alpha: float = 0.05, power: float = POWER) -> dict:
+    """Power of the two-sided paired t test at ``n`` pairs: the smallest d_z it detects with ``power``,
+    and for the observed d_z and the paper's (Sec. 5.3) the power at n and the pairs that power needs."""
+    def at(dz: float | None) -> dict:
+        if dz is None or not math.isfinite(dz):
+            return {"dz": None, "power": None, "n_required": None}
+        return {"dz": float(dz), "power": paired_t_power(abs(dz), n, alpha=alpha),
+                "n_required": n_required(dz, power=power, alpha=alpha)}
+
+    return {"endpoint": PRIMARY, "n": int(n), "alpha": float(alpha), "power": float(power),
+            "min_detectable_dz": min_detectable_dz(n, power=power, alpha=alpha),
+            "observed": at(dz_observed), "paper": at(PAPER["dz"])}
+
+
+def power_frame(pw: Mapping[str, Any]) -> pd.DataFrame:
+    """The power table of a stage: one row for the observed effect of the primary endpoint, one for the
+    paper's."""
+    rows = []
+    for key, label in (("observed", f"observed (eval {pw['endpoint']})"), ("paper", "paper (Sec. 5.3)")):
+        r = pw[key]
+        rows.append({"effect": label, "dz": r["dz"], "pairs": pw["n"], "power_at_pairs": r["power"],
+                     "pairs_for_power": r["n_required"], "min_detectable_dz": pw["min_detectable_dz"]})
+    out = pd.DataFrame(rows)
+    out["pairs_for_power"] = pd.Series([r["pairs_for_power"] for r in rows], dtype=object)  # int or None
+    return out
+
+
+def _formal_sections(runs: pd.DataFrame, stages: Sequence[str], missing: list[str], *, n_boot: int,
+                     seed: int, alpha: float) -> list[_Section]:
+    """One section per further formal-kind stage: Table 5 per metric, the family comparison (Holm and BH)
+    and the power of its paired t test."""
+    out: list[_Section] = []
+    taken = {"formal"}
+    for stage in stages:
+        slug = _slug(stage)
+        if slug in taken:
+            missing.append(f"{stage} stage: its file name {slug!r} is another formal-kind stage's; not reported")
+            continue
+        taken.add(slug)
+        done = _check_rows(runs[(runs["stage"].astype(str) == stage) & (runs["kind"].astype(str) == "formal")],
+                           stage, missing)
+        sec = _Section(stage, slug, {})
+        paired = None
+        if not done.empty:
+            stage_in = _paired_input(done)
+            _note_unpaired(stage_in, missing, stage)
+            sec.artifacts, family = _paired_tables(stage_in, stage, f"table5_{slug}", f"Table 5 ({stage})",
+                                                   missing)
+            paired = _family_stats(family, n_boot=n_boot, seed=seed, alpha=alpha)
+        if paired is None:
+            sec.paired = {"stage": stage, "available": False,
+                          "reason": f"no {stage} baseline/sdo pairs (see missing)"}
+        else:
+            paired = {"stage": stage, **paired, "available": True}
+            prim = paired["comparisons"].get(PRIMARY)
+            if prim is not None:
+                paired["power"] = power_summary(prim["n"], prim.get("dz"), alpha=alpha)
+                sec.artifacts.append(_table_artifact(
+                    f"table_power_{slug}", f"Power of the paired t test ({stage})",
+                    f"Two-sided paired t test, α = {alpha:g}: the smallest d_z detected with "
+                    f"{POWER * 100:.0f} % power at these pairs, and for the observed d_z of eval return and "
+                    f"the paper's d_z = {PAPER['dz']} the power at these pairs and the pairs "
+                    f"{POWER * 100:.0f} % power needs.",
+                    power_frame(paired["power"]),
+                    {"dz": ".4g", "power_at_pairs": ".4f", "min_detectable_dz": ".4g"}))
+            else:
+                missing.append(f"{stage} stage: no paired eval_return; no power analysis")
+            sec.paired = paired
+        out.append(sec)
+    return out
+
+
+def _write_section_json(out: Path, sections: Sequence[_Section]) -> None:
+    """``paired_<slug>.json`` per section; one left by a stage no longer in the runs is removed."""
+    keep = {f"paired_{sec.slug}.json" for sec in sections}
+    for sec in sections:
+        T.atomic_write_text(out / f"paired_{sec.slug}.json", _dump_json(sec.paired))
+    for f in out.glob("paired_*.json"):
+        if f.name not in keep and f.is_file():
+            f.unlink()
 
 
 def _training_curves(curves: pd.DataFrame | None) -> list[_Artifact]:
@@ -601,7 +744,7 @@ def _training_curves(curves: pd.DataFrame | None) -> list[_Artifact]:
         return out
     for stage, g in curves.groupby("stage", sort=True):
         g = canonical_order(g.copy())
-        name = "curves_" + "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in str(stage))
+        name = "curves_" + _slug(stage)
         out.append(_figure_artifact(
             name, f"Training curves — {stage}",
             "Training metrics per condition, mean ± sd over seeds.", (g,),
@@ -728,7 +871,66 @@ def paired_summary_frame(paired: Mapping[str, Any]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _render_index(study, artifacts, files, missing, paired, provenance, runs, head=None) -> str:
+def _paired_html(paired: Mapping[str, Any]) -> list[str]:
+    """The family paragraph, the summary table and the warnings of one paired comparison."""
+    e = html.escape
+    parts = ["<p>Family: " + ", ".join(e(x) for x in paired["family"]) +
+             "; Holm and Benjamini–Hochberg adjustments across it.</p>",
+             paired_summary_frame(paired).to_html(index=False, escape=False)]
+    warns = sorted({w for c in paired["comparisons"].values() for w in c.get("warnings", [])})
+    if warns:
+        parts.append("<ul>" + "".join(f"<li>{e(w)}</li>" for w in warns) + "</ul>")
+    return parts
+
+
+def power_paragraph(pw: Mapping[str, Any]) -> str:
+    """The power analysis of a stage in one paragraph (plain text)."""
+    def f(v, fmt):
+        return "—" if v is None else format(v, fmt)
+
+    def need(r):
+        return "more than 100000" if r["dz"] and r["n_required"] is None else f(r["n_required"], "d")
+
+    obs, pap = pw["observed"], pw["paper"]
+    return (f"With {pw['n']} pairs the two-sided paired t test (α = {pw['alpha']:g}) detects d_z ≥ "
+            f"{f(pw['min_detectable_dz'], '.3g')} with {pw['power'] * 100:.0f} % power. The observed d_z of eval "
+            f"{pw['endpoint']} is {f(obs['dz'], '.3g')}: power {f(obs['power'], '.2f')} at these pairs, "
+            f"{need(obs)} pairs for {pw['power'] * 100:.0f} %. The paper's d_z = {f(pap['dz'], 'g')}: power "
+            f"{f(pap['power'], '.2f')}, {need(pap)} pairs for {pw['power'] * 100:.0f} %.")
+
+
+def _table_html(a: _Artifact, files: Mapping[str, list[str]]) -> list[str]:
+    e = html.escape
+    df = next(iter(a.tables.values()))
+    links = " · ".join(f"<a href='{e(f)}'>{e(Path(f).suffix[1:])}</a>" for f in files[a.name])
+    parts = [f"<h2 id='{e(a.name)}'>{e(a.title)}</h2>"]
+    if a.caption:
+        parts.append(f"<p>{e(a.caption)}</p>")
+    parts.append(df.to_html(index=False, na_rep="—", float_format=lambda x: f"{x:.4f}") + f"<p>{links}</p>")
+    return parts
+
+
+def _section_html(sec: _Section, files: Mapping[str, list[str]]) -> list[str]:
+    """A further formal-kind stage on the page: its paired comparison, power analysis and tables."""
+    e = html.escape
+    parts = [f"<section id='paired_{e(sec.slug)}'><h2>Paired comparison — {e(sec.stage)} (formal kind, "
+             f"baseline vs sdo)</h2>",
+             f"<p>Statistics: <a href='paired_{e(sec.slug)}.json'>paired_{e(sec.slug)}.json</a></p>"]
+    if sec.paired.get("available"):
+        parts += _paired_html(sec.paired)
+        if sec.paired.get("power"):
+            parts.append(f"<p>{e(power_paragraph(sec.paired['power']))}</p>")
+    else:
+        parts.append(f"<p>Not available: {e(sec.paired.get('reason', ''))}</p>")
+    for a in sec.artifacts:
+        if a.name in files and a.kind == "table":
+            parts += _table_html(a, files)
+    parts.append("</section>")
+    return parts
+
+
+def _render_index(study, artifacts, files, missing, paired, provenance, runs, head=None, *,
+                  sections: Sequence[_Section] = ()) -> str:
 
     e = html.escape
     parts = [
@@ -744,7 +946,9 @@ def _render_index(study, artifacts, files, missing, paired, provenance, runs, he
         headline_html(head) if head is not None else "",
         "<p>Files: <a href='runs.csv'>runs.csv</a> · <a href='paired.json'>paired.json</a> · "
         "<a href='provenance.json'>provenance.json</a> · <a href='manifest.json'>manifest.json</a> · "
-        "<a href='headline.txt'>headline.txt</a></p>",
+        "<a href='headline.txt'>headline.txt</a>"
+        + "".join(f" · <a href='paired_{e(sec.slug)}.json'>paired_{e(sec.slug)}.json</a>" for sec in sections)
+        + "</p>",
     ]
     if missing:
         parts.append("<div class='missing'><h2>Missing or incomplete</h2><ul>")
@@ -760,14 +964,13 @@ def _render_index(study, artifacts, files, missing, paired, provenance, runs, he
         parts.append(f"<h2>Control runs ({n}{of})</h2>" + counts.to_html(index=False, na_rep="—"))
     parts.append("<h2>Paired formal comparison (baseline vs sdo)</h2>")
     if paired.get("available"):
-        parts.append("<p>Family: " + ", ".join(e(x) for x in paired["family"]) +
-                     "; Holm and Benjamini–Hochberg adjustments across it.</p>")
-        parts.append(paired_summary_frame(paired).to_html(index=False, escape=False))
-        warns = sorted({w for c in paired["comparisons"].values() for w in c.get("warnings", [])})
-        if warns:
-            parts.append("<ul>" + "".join(f"<li>{e(w)}</li>" for w in warns) + "</ul>")
+        parts += _paired_html(paired)
     else:
         parts.append(f"<p>Not available: {e(paired.get('reason', ''))}</p>")
+    in_section = set()
+    for sec in sections:
+        parts += _section_html(sec, files)
+        in_section |= {a.name for a in sec.artifacts}
     for a in artifacts:
         if a.name not in files:
             continue
@@ -780,14 +983,9 @@ def _render_index(study, artifacts, files, missing, paired, provenance, runs, he
             parts.append(f"<figcaption>{e(a.caption)}" + (f" (<a href='{e(pdf)}'>PDF</a>)" if pdf else "") +
                          "</figcaption></figure>")
     for a in artifacts:
-        if a.name not in files or a.kind != "table":
+        if a.name not in files or a.kind != "table" or a.name in in_section:
             continue
-        df = next(iter(a.tables.values()))
-        links = " · ".join(f"<a href='{e(f)}'>{e(Path(f).suffix[1:])}</a>" for f in files[a.name])
-        parts.append(f"<h2 id='{e(a.name)}'>{e(a.title)}</h2>")
-        if a.caption:
-            parts.append(f"<p>{e(a.caption)}</p>")
-        parts.append(df.to_html(index=False, na_rep="—", float_format=lambda x: f"{x:.4f}") + f"<p>{links}</p>")
+        parts += _table_html(a, files)
     if provenance:
         parts.append("<h2>Provenance</h2><pre>" + e(_dump_json(provenance)) + "</pre>")
     parts.append("</body></html>\n")
