@@ -223,8 +223,8 @@ def report_main(argv: Sequence[str], from_spec: Callable[..., Any] | None = None
         print(msg if msg.startswith(str(where)) else f"{where}: {msg}", file=sys.stderr)
         return 2
     if res.kept_previous is not None:
-        print(f"report: {res.kept_previous}/index.html kept: this build has no paired formal comparison and that "
-              f"report has one; the new build is {res.index_html}")
+        print(f"report: {res.kept_previous}/index.html kept: this build lacks paired comparisons that report has "
+              f"({', '.join(res.lost_comparisons)}); the new build is {res.index_html}")
     else:
         print(f"report: {res.index_html}")
     print(f"built {len(res.built)}, up to date {len(res.skipped)}")

@@ -141,6 +141,8 @@ class ReportResult:
     paired_stages: dict[str, dict] = field(default_factory=dict)
     # set when the new build was put aside because it lacks what the report it would replace has
     kept_previous: Path | None = None
+    # what the previous report had and this build lacks: "formal" (paired.json), paired_<stage>.json names
+    lost_comparisons: tuple[str, ...] = ()
 
 
 # ------------------------------------------------------------------------------------------ hashing
@@ -351,9 +353,9 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
 
     The report is built in a hidden sibling folder (``.<name>.building-<pid>``, seeded with a copy of
     the current report so that up-to-date figures are not redrawn) and moved into place only when the
-    build finished. A build that lacks the paired formal comparison the current report has (a failed or
-    half-run variant) does not replace it: it goes to ``<name>.incomplete/`` and ``kept_previous`` says
-    so. A failed build leaves the current report as it was."""
+    build finished. A build that lacks a paired comparison the current report has (the formal one or
+    that of a further formal-kind stage: a failed or half-run variant) does not replace it: it goes to
+    ``<name>.incomplete/``, and ``kept_previous`` and ``lost_comparisons`` say so. A failed build leaves the current report as it was."""
     out = Path(out_dir)
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = out.parent / f".{out.name}.building-{os.getpid()}"
@@ -370,17 +372,26 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
         shutil.rmtree(staging, ignore_errors=True)
         raise
     target, kept = out, None
-    if _paired_available(out) and not (res.paired or {}).get("available"):
+    have = {"formal"} if (res.paired or {}).get("available") else set()
+    have |= {f"paired_{_slug(st)}.json" for st, p in res.paired_stages.items() if (p or {}).get("available")}
+    lost = tuple(sorted(_paired_available(out) - have)) if out.is_dir() else ()
+    if lost:
         target, kept = out.with_name(out.name + ".incomplete"), out
     _swap_in(staging, target)
-    return dataclasses.replace(res, out_dir=target, index_html=target / "index.html", kept_previous=kept)
+    return dataclasses.replace(res, out_dir=target, index_html=target / "index.html", kept_previous=kept,
+                               lost_comparisons=lost)
 
 
-def _paired_available(report_dir: Path) -> bool:
-    try:
-        return bool(json.loads((report_dir / "paired.json").read_text()).get("available"))
-    except (OSError, ValueError, AttributeError):
-        return False
+def _paired_available(report_dir: Path) -> set[str]:
+    """The paired comparisons a built report holds: ``formal`` for an available ``paired.json``, and the
+    file name of each available ``paired_<stage>.json`` (the further formal-kind stages)."""
+    def available(f: Path) -> bool:
+        try:
+            return bool(json.loads(f.read_text()).get("available"))
+        except (OSError, ValueError, AttributeError):
+            return False
+    got = {"formal"} if available(report_dir / "paired.json") else set()
+    return got | {f.name for f in report_dir.glob("paired_*.json") if available(f)}
 
 
 def _swap_in(src: Path, dst: Path) -> None:

@@ -194,10 +194,13 @@ def test_unpaired_powered_seed_and_staleness(tmp_path):
     want = "paired result (powered, sdo - baseline, eval return, 15 seeds)"
     assert any(ln.startswith(want) for ln in r3.headline.lines)
     assert "seed 7 has a finished baseline run" in (tmp_path / "index.html").read_text()
-    # the stage gone: its json and tables go too, the formal report stays
+    # the stage gone: that build lacks the powered comparison, so it is put aside (the report stays);
+    # in it the stage's json and tables are gone, the formal comparison is there
     r4 = build_report(base, tmp_path, study="s", provenance={}, n_boot=NB)
-    assert not (tmp_path / "paired_powered.json").exists()
-    assert not (tmp_path / "tables" / "table_power_powered.csv").exists()
+    assert r4.kept_previous == tmp_path and r4.lost_comparisons == ("paired_powered.json",)
+    assert (tmp_path / "paired_powered.json").exists()
+    assert not (r4.out_dir / "paired_powered.json").exists()
+    assert not (r4.out_dir / "tables" / "table_power_powered.csv").exists()
     assert r4.paired["available"] and r4.paired_stages == {}
 
 
@@ -214,3 +217,23 @@ def test_powered_stage_without_pairs(tmp_path):
     assert "paired result (powered): not available (no finished baseline/sdo pair in the powered stage)" \
         in res.headline.lines
     assert "Not available: no powered baseline/sdo pairs" in (tmp_path / "index.html").read_text()
+
+
+def test_a_build_that_loses_the_powered_comparison_does_not_replace_the_report(tmp_path):
+    """The formal comparison intact, the powered stage's pairs gone (a half-run variant): the build is put
+    aside as <name>.incomplete and names what it lacks; the good report stays byte for byte."""
+    base = StudyTables(runs=synth_tables(0, n_formal=3).runs)
+    out = tmp_path / "demo"
+    good = build_report(with_powered(base, powered_rows()), out, study="demo", provenance={}, n_boot=NB)
+    assert good.kept_previous is None and good.lost_comparisons == ()
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    half = powered_rows()
+    half = half[half["condition"] == "baseline"]  # no sdo run of the powered stage finished
+    worse = build_report(with_powered(base, half), out, study="demo", provenance={}, n_boot=NB)
+    assert worse.paired["available"]  # the formal comparison is still there
+    assert worse.kept_previous == out and worse.lost_comparisons == ("paired_powered.json",)
+    assert worse.out_dir == tmp_path / "demo.incomplete"
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    # a build with both comparisons replaces it
+    again = build_report(with_powered(base, powered_rows(seed=8)), out, study="demo", provenance={}, n_boot=NB)
+    assert again.kept_previous is None and again.out_dir == out

@@ -45,8 +45,9 @@ def study_outcome(spec_path, overrides, st: RunStore, *, report: bool, report_di
         else:
             n_missing = len(res.missing)
             if res.kept_previous is not None:
-                out.report_line = (f"report: {res.kept_previous}/index.html kept (this build has no paired formal "
-                                   f"comparison and that report has one); this build: {res.index_html}")
+                out.report_line = (f"report: {res.kept_previous}/index.html kept (this build lacks paired "
+                                   f"comparisons that report has: {', '.join(res.lost_comparisons)}); "
+                                   f"this build: {res.index_html}")
             else:
                 out.report_line = f"report: {res.index_html}" + (
                     f" ({n_missing} item(s) missing, listed on the page)" if n_missing else "")
