@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections import Counter
 import sys
 from pathlib import Path
 
@@ -57,9 +58,14 @@ def main(argv=None) -> int:
     tables: dict[str, list] = {k: [] for k in ("forecast_baselines", "forecast_baselines_parts", "prior_sanity",
                                                "prior_sanity_dist", "spearman", "spearman_within")}
     roles, results, cal_of = None, {}, {}
-    for d, cfg in _runs(a.store, "calibration"):
-        res = json.loads((d / "results.json").read_text())
+    cals = [(d, cfg, json.loads((d / "results.json").read_text())) for d, cfg in _runs(a.store, "calibration")]
+    n_label = Counter(res.get("model", d.name) for d, _, res in cals)
+    for d, cfg, res in cals:
+        # the label names the architecture only: predictors that share it (trained differently) are
+        # told apart by their calibration stage's name
         model = res.get("model", d.name)
+        if n_label[model] > 1:
+            model = f"{model} [{cfg.get('stage', d.name)}]"
         results[model] = {k: res.get(k) for k in ("prior_warnings", "forecast_summary", "priors", "unseen_clips",
                                                   "scale_floor_q", "scale_floor_qd", "n_windows")}
         results[model]["calibration_run"] = d.name
@@ -69,7 +75,9 @@ def main(argv=None) -> int:
             p = d / "artifacts" / f"{name}.csv"
             if p.is_file():
                 df = pd.read_csv(p)
-                if "model" not in df.columns:
+                if "model" in df.columns:
+                    df["model"] = model  # one calibration run, one predictor
+                else:
                     df.insert(0, "model", model)
                 tables[name].append(df)
         if roles is None and (d / "artifacts" / "roles.csv").is_file():
