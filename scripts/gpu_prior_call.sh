@@ -6,7 +6,8 @@
 #   PRIOR_ONLY=calibration_right bash scripts/gpu_prior_call.sh   (only that stage and what it needs)
 # Stage times on one H100 (2026-12-16): data 1 s, predictor_table1 312 s, predictor_right 48 s, each
 # calibration 3-7 s; install and start-up were not timed: the whole call is ~430 s, the right-sized half
-# ~120 s (estimates).
+# ~120 s (estimates). That Table 1 predictor ran 2,900 coarse steps (old hold-last base); with the ridge
+# base stage 1 stops after 800 (it does on the CPU), so PRIOR_ONLY=calibration_table1 is likely ~200 s.
 # The store leaves out checkpoints and the Table 1 weights (~250 MB, more than a call brings back);
 # the right-sized predictor's weights (~1.3 MB) come back. Then, here:
 #   mkdir -p /tmp/g18 && tar -xzf OUT/store.tar.gz -C /tmp/g18
