@@ -18,8 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections import Counter
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
