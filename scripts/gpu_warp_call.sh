@@ -20,7 +20,8 @@
 #   accuracy solver_accuracy.py, JAX and Warp against JAX Newton 50/50 -> $OUT/solver_accuracy_gpu.json
 #   pd       pd_feasibility.py on both backends at 4 / 4               -> $OUT/pd_feasibility_gpu*.json
 #   sdo      profile_env.py's sdo_terms_b20480: the SDO reward's arithmetic alone  -> $OUT/profile_sdo_terms.jsonl
-#   profile  profile_ppo_parts.py: the parts of a PPO update beside the physics, Warp 4 / 4, 10 runs
+#   profile  profile_ppo_parts.py: the parts of a PPO update beside the physics, Warp 4 / 4, 10 runs; it takes what is left
+#            minus 90 s, so list it last (e.g. warp10,warp10u,profile)
 #                                                                       -> $OUT/profile_ppo_parts.jsonl
 #   test     python -m pytest -m gpu (the Warp env against JAX, a tiny PPO run and its resume)
 # benchmarks/merge_throughput.py then writes reports/bench/ppo_throughput.json from the bench files.
