@@ -6,7 +6,11 @@
 #   1. carry [".stage0"]          command: mkdir -p /root/stage && cp .stage0/part.* /root/stage/
 #   2. carry [".stage1"]          command: mkdir -p /root/stage && cp .stage1/part.* /root/stage/
 #   3. carry [".stage2", ".whl"]  command: bash scripts/gpu_warp_call.sh STEP[,STEP...]
-# (a machine stays warm ~30 s after a call). This script unpacks warp into /tmp/site when it is not
+# (a machine stays warm ~30 s after a call). A chunk may ride with another call that has room and the
+# order does not matter (warp_site.sh sorts the parts): e.g. carry [".whl", ".stage2"] with
+#   mkdir -p /root/stage && cp .stage2/part.* /root/stage/ && bash scripts/gpu_prior_call.sh
+# then .stage0 and .stage1 as above, the last call carrying no .whl (the wheels are in /tmp/site already).
+# This script unpacks warp into /tmp/site when it is not
 # there yet (a later call on the same warm machine skips it), installs the carried wheels
 # (scripts/gpu_wheels.sh), then runs each STEP under what is left of DEADLINE_S (default 560 s),
 # each result into $OUT as soon as it exists:
