@@ -159,8 +159,9 @@ def main(argv=None) -> None:
     timed("env", with_unroll(False, env_run), (st, acts), worlds * args.k)
     timed("env_unroll", with_unroll(True, env_run), (st, acts), worlds * args.k)
     if want & {"env_nested", "env_nested_unroll"}:
-        nest = lambda x: x.reshape((args.n_runs, args.num_envs) + x.shape[1:])  # noqa: E731
-        st_n = jax.tree.map(nest, st)
+        # reset under the nested vmap, as train_many does: reshaping the flat state fails on Warp,
+        # whose mjx.Data holds leaves without a per-world axis (shape (0,), measured 2026-12-20)
+        st_n = jax.jit(jax.vmap(jax.vmap(env.reset)))(keys.reshape((args.n_runs, args.num_envs) + keys.shape[1:]))
         acts_n = acts.reshape((args.k, args.n_runs, args.num_envs, env.action_size))
         step_n = jax.vmap(jax.vmap(env.step, in_axes=(0, 0, None)), in_axes=(0, 0, None))
 

@@ -123,7 +123,20 @@ def main(argv=None) -> int:
                   **{k: (None if pd.isna(v) else v) for k, v in best.to_dict().items()}}
         atomic_write_text(a.out / "right_sized.json", json.dumps(choice, indent=2, sort_keys=True, default=str))
     if a.dataset is not None and choice is not None:
-        _scale_floors(a, choice, cal_of[choice["model"]])
+        # the floors analysis rebuilds priors, so it needs weights on this machine; the Table 1
+        # predictor's (246 MB) do not come back from a GPU call: fall back to the best model whose do
+        have = pred[pred["weights_bytes"].notna()] if "weights_bytes" in pred else pred.iloc[:0]
+        have = have[have["mean_heldout_refined_mse"].notna()] if len(have) else have
+        floors_of = choice if pd.notna(choice.get("weights_bytes")) else (
+            {k: (None if pd.isna(v) else v) for k, v in have.loc[have["mean_heldout_refined_mse"].idxmin()].to_dict().items()}
+            if len(have) else None)
+        if floors_of is None:
+            print(f"collect_prior: no predictor weights in {a.store}; scale_floors.csv not rebuilt", file=sys.stderr)
+        else:
+            if floors_of["run"] != choice["run"]:
+                print(f"collect_prior: {choice['model']}'s weights are not in the store; the scale-floor "
+                      f"analysis uses {floors_of['model']}", file=sys.stderr)
+            _scale_floors(a, floors_of, cal_of[floors_of["model"]])
     print(json.dumps({"out": str(a.out), "models": sorted(results), "right_sized": choice and choice["model"]}))
     return 0
 
