@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # GPU calls for the MuJoCo Warp backend (EnvConfig.backend: warp). warp-lang travels in three staged
-# chunks (../shared/device/stage.sh warp, CHUNK_MB=38 -> .stage0 .stage1 .stage2; each call carries
+# chunks (../shared/device/stage.sh warp, CHUNK_MB=36 -> .stage0 .stage1 .stage2; each call carries
 # at most 64 MiB with the tracked tree), the first two copied to /root/stage by the first two calls,
 # one right after the other:
 #   1. carry [".stage0"]          command: mkdir -p /root/stage && cp .stage0/part.* /root/stage/
