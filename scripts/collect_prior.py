@@ -123,13 +123,7 @@ def main(argv=None) -> int:
                   **{k: (None if pd.isna(v) else v) for k, v in best.to_dict().items()}}
         atomic_write_text(a.out / "right_sized.json", json.dumps(choice, indent=2, sort_keys=True, default=str))
     if a.dataset is not None and choice is not None:
-        # the floors analysis rebuilds priors, so it needs weights on this machine; the Table 1
-        # predictor's (246 MB) do not come back from a GPU call: fall back to the best model whose do
-        have = pred[pred["weights_bytes"].notna()] if "weights_bytes" in pred else pred.iloc[:0]
-        have = have[have["mean_heldout_refined_mse"].notna()] if len(have) else have
-        floors_of = choice if pd.notna(choice.get("weights_bytes")) else (
-            {k: (None if pd.isna(v) else v) for k, v in have.loc[have["mean_heldout_refined_mse"].idxmin()].to_dict().items()}
-            if len(have) else None)
+        floors_of = _floors_model(pred, choice)
         if floors_of is None:
             print(f"collect_prior: no predictor weights in {a.store}; scale_floors.csv not rebuilt", file=sys.stderr)
         else:
@@ -139,6 +133,21 @@ def main(argv=None) -> int:
             _scale_floors(a, floors_of, cal_of[floors_of["model"]])
     print(json.dumps({"out": str(a.out), "models": sorted(results), "right_sized": choice and choice["model"]}))
     return 0
+
+
+def _floors_model(pred: pd.DataFrame, choice: dict) -> dict | None:
+    """The predictor the scale-floor analysis rebuilds priors with: the chosen one when its weights are
+    in the store, else the one with the lowest held-out error among those whose weights are (the
+    Table 1 predictor's 246 MB do not come back from a GPU call); None when no weights are there."""
+    if choice.get("weights_bytes") is not None and pd.notna(choice.get("weights_bytes")):
+        return choice
+    if "weights_bytes" not in pred or "mean_heldout_refined_mse" not in pred:
+        return None
+    have = pred[pred["weights_bytes"].notna() & pred["mean_heldout_refined_mse"].notna()]
+    if not len(have):
+        return None
+    best = have.loc[have["mean_heldout_refined_mse"].idxmin()]
+    return {k: (None if pd.isna(v) else v) for k, v in best.to_dict().items()}
 
 
 def _scale_floors(a, choice: dict, cal_dir: Path) -> None:

@@ -65,3 +65,15 @@ def test_distinct_labels_are_kept_as_stored(tmp_path):
          artifacts={"forecast_baselines": _forecasts(0.5, 0.4)})
     assert collect_prior.main(["--store", str(store), "--out", str(out)]) == 0
     assert pd.read_csv(out / "predictors.csv")["model"].tolist() == [LABEL]
+
+
+def test_floors_fall_back_to_a_predictor_whose_weights_are_here():
+    pred = pd.DataFrame([
+        {"run": "big", "model": "table1", "weights_bytes": None, "mean_heldout_refined_mse": 0.58},
+        {"run": "small", "model": "s", "weights_bytes": 3.0e6, "mean_heldout_refined_mse": 0.59},
+        {"run": "worse", "model": "xs", "weights_bytes": 2.0e6, "mean_heldout_refined_mse": 0.70},
+    ])
+    chosen = pred.iloc[0].to_dict()
+    assert collect_prior._floors_model(pred, chosen)["run"] == "small"
+    assert collect_prior._floors_model(pred, pred.iloc[2].to_dict())["run"] == "worse"  # its weights are here
+    assert collect_prior._floors_model(pred.iloc[:1], chosen) is None
