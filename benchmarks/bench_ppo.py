@@ -132,7 +132,8 @@ def measure_ours(args) -> dict:
     env.unroll_substeps = bool(getattr(args, "unroll_substeps", False))  # read when the program is traced
     hidden = [16, 16] if args.tiny else [512, 256]
     pc = PPOConfig(num_envs=args.num_envs, num_steps=args.num_steps, num_minibatches=args.num_minibatches,
-                   hidden=hidden, checkpoint_every=args.updates, total_timesteps=args.num_envs * args.num_steps * args.updates)
+                   hidden=hidden, checkpoint_every=args.updates, total_timesteps=args.num_envs * args.num_steps * args.updates,
+                   compute_dtype=getattr(args, "compute_dtype", None))
     trainer = make_train(pc, env)
     rngs = jnp.stack([jax.random.PRNGKey(i) for i in range(args.n_runs)])
     out = {}
@@ -160,7 +161,8 @@ def measure_ours(args) -> dict:
                     solver=env_cfg.solver or "model's (Newton)",
                     model=source, nq=env.layout.nq, nv=env.layout.nv, nu=env.action_size,
                     ncon_pairs=int(env.mj_model.npair), ngeom=int(env.mj_model.ngeom),
-                    unroll_substeps=env.unroll_substeps, matmul_precision=getattr(args, "matmul_precision", None))
+                    unroll_substeps=env.unroll_substeps, matmul_precision=getattr(args, "matmul_precision", None),
+                    compute_dtype=pc.compute_dtype)
     return dict(out=out, settings=settings, env=env, buffers=env.buffers)
 
 
@@ -265,6 +267,8 @@ def main(argv=None) -> dict:
                     help="the env's physics substeps written out instead of a lax.scan (ImitationEnv.unroll_substeps)")
     ap.add_argument("--matmul-precision", default=None, choices=["default", "tensorfloat32", "float32", "bfloat16", "highest"],
                     help="jax.default_matmul_precision for the PPO program (default: JAX's own)")
+    ap.add_argument("--compute-dtype", default=None, choices=["float32", "bfloat16"],
+                    help="PPOConfig.compute_dtype: the MLPs' arrays in bfloat16 (default: float32)")
     ap.add_argument("--peer-evals", type=int, default=5)
     ap.add_argument("--dataset", type=str, default=None)
     ap.add_argument("--tiny", action="store_true", help="CPU smoke test on the tests' tiny model")

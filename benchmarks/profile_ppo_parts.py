@@ -20,9 +20,11 @@ them, so the parts of an update add up:
 - ``rollout`` / ``rollout_unroll``: ``Trainer.rollout`` (policy + value MLPs, normalisers, env) of
   all runs (nested vmap), ``num_steps`` steps;
 - ``learn`` (and ``learn_<precision>`` under ``jax.default_matmul_precision``): ``Trainer.learn`` (GAE,
-  ``update_epochs`` x ``num_minibatches`` Adam steps) on one rollout's transitions;
+  ``update_epochs`` x ``num_minibatches`` Adam steps) on one rollout's transitions; ``learn_bf16_arrays``
+  the same with ``PPOConfig.compute_dtype = bfloat16`` (the MLPs' arrays, not a precision flag);
 - ``shuffle``: the learn step's per-epoch permutation and gather of the observations alone;
-- ``update`` / ``update_unroll``: ``Trainer.update`` (rollout + learn), what ``train_many`` runs.
+- ``update`` / ``update_unroll``: ``Trainer.update`` (rollout + learn), what ``train_many`` runs;
+  ``update_bf16_arrays`` with ``compute_dtype = bfloat16``.
 """
 from __future__ import annotations
 
@@ -38,7 +40,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
 PARTS = ("physics_unroll", "physics_scan", "env", "env_unroll", "env_nested", "env_nested_unroll", "rollout", "rollout_unroll", "learn",
-         "learn_tensorfloat32", "learn_highest", "learn_bfloat16", "shuffle", "update", "update_unroll")
+         "learn_tensorfloat32", "learn_highest", "learn_bfloat16", "learn_bf16_arrays", "shuffle", "update", "update_unroll",
+         "update_bf16_arrays")
 
 
 def _append(path: Path | None, row: dict) -> None:
@@ -198,10 +201,16 @@ def main(argv=None) -> None:
             return jax.lax.scan(epoch, jnp.float32(0), jax.random.split(rng, pc.update_epochs))[0]
 
         timed("shuffle", jax.vmap(shuffle), (traj.obs, rngs), per_update)
+        if "learn_bf16_arrays" in want:  # PPOConfig.compute_dtype = bfloat16: the arrays, not a precision flag
+            learn_b = jax.vmap(make_train(pc.model_copy(update={"compute_dtype": "bfloat16"}), env).learn)
+            timed("learn_bf16_arrays", learn_b, (runner, carry, traj), per_update, compute_dtype="bfloat16")
         del carry, traj
     upd = jax.vmap(trainer.update, in_axes=(0, 0, None))
     timed("update", with_unroll(False, upd), (runner, sdo, p), per_update)
     timed("update_unroll", with_unroll(True, upd), (runner, sdo, p), per_update)
+    if "update_bf16_arrays" in want:
+        upd_b = jax.vmap(make_train(pc.model_copy(update={"compute_dtype": "bfloat16"}), env).update, in_axes=(0, 0, None))
+        timed("update_bf16_arrays", upd_b, (runner, sdo, p), per_update, compute_dtype="bfloat16")
 
 
 if __name__ == "__main__":

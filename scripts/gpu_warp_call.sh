@@ -19,6 +19,7 @@
 #   warp10   the same on Warp at Newton 4 / 4, 10 runs (20,480 worlds) -> $OUT/ppo_warp_i4l4_n10.json
 #   warp10u  warp10 with the substeps written out (--unroll-substeps) and, with PRECISION=..., that
 #            matmul precision                                        -> $OUT/ppo_warp_i4l4_n10_unroll[_P].json
+#   warp10b  warp10 with the MLPs' arrays in bfloat16 (PPOConfig.compute_dtype) -> $OUT/ppo_warp_i4l4_n10_bf16.json
 #   warp20   Warp 4 / 4, 20 runs (40,960 worlds)                       -> $OUT/ppo_warp_i4l4_n20.json
 #   peer     Brax PPO on Brax's MJX humanoid, its own training/sps     -> $OUT/ppo_peer.json
 #   accuracy solver_accuracy.py, JAX and Warp against JAX Newton 50/50 -> $OUT/solver_accuracy_gpu.json
@@ -57,6 +58,7 @@ for s in "${STEPS[@]}"; do
   case "$s" in
     jax)    step jax 90 $B --n-runs 10 --solver-iterations 2 --ls-iterations 2 --no-peer --out "$OUT/ppo_jax_i2l2_n10.json" ;;
     warp10) step warp10 90 $B --n-runs 10 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer ${GRAPH:+--graph-mode $GRAPH} --out "$OUT/ppo_warp_i4l4_n10.json" ;;
+    warp10b) step warp10b 90 $B --n-runs 10 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer --compute-dtype bfloat16 --out "$OUT/ppo_warp_i4l4_n10_bf16.json" ;;
     warp10u) step warp10u 90 $B --n-runs 10 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer --unroll-substeps ${PRECISION:+--matmul-precision $PRECISION} --out "$OUT/ppo_warp_i4l4_n10_unroll${PRECISION:+_$PRECISION}.json" ;;
     warp20) step warp20 90 $B --n-runs 20 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer ${GRAPH:+--graph-mode $GRAPH} --out "$OUT/ppo_warp_i4l4_n20.json" ;;
     peer)   step peer 200 python3 -c "

@@ -277,6 +277,17 @@ class PPOConfig(Strict):
     normalize_obs: bool = True
     normalize_reward: bool = True
     checkpoint_every: Pos = 10  # updates
+    # the MLPs' compute dtype (sdo/control/ppo.py `_mlp`): None keeps float32 throughout; bfloat16 runs
+    # their products and hidden activations in bfloat16 (float32 accumulation, parameters and Adam).
+    # Unset stays out of the resolved config, so runs stored before the field existed keep their keys
+    compute_dtype: Literal["float32", "bfloat16"] | None = None
+
+    @model_serializer(mode="wrap")
+    def _identity_stable(self, handler):
+        out = handler(self)
+        if isinstance(out, dict) and out.get("compute_dtype") is None:
+            out.pop("compute_dtype", None)
+        return out
 
     @model_validator(mode="after")
     def _divisible(self) -> "PPOConfig":

@@ -203,3 +203,32 @@ def test_ppo_improves_and_evaluator(setup, tmp_path):
     png = plot_rollout(ro, tmp_path / "rollout.png", joint_names=("rhip", "rknee", "lhip", "lknee"))
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     print(f"[ppo] eval trained {ev['eval_return']:.2f} vs zero-action {ev0['eval_return']:.2f}")
+
+
+def test_bf16_compute_dtype_stays_out_of_identity_and_trains(setup, baseline_run):
+    """PPOConfig.compute_dtype: unset keeps the dump (so stored run keys); bfloat16 runs the MLPs' arrays
+    in bfloat16 with float32 parameters, outputs close to float32's, and trains deterministically."""
+    from sdo.control.ppo import _mlp
+    assert "compute_dtype" not in PC.model_dump()
+    b16 = PC.model_copy(update={"compute_dtype": "bfloat16"})
+    assert PPOConfig(**b16.model_dump()).model_dump()["compute_dtype"] == "bfloat16"
+    with pytest.raises(ValueError, match="compute_dtype"):
+        PPOConfig(compute_dtype="float16")
+    env, trainer, params = setup
+    actor = baseline_run.runner.params["actor"]
+    a0 = _run(actor, 0)
+    obs = jax.random.normal(K0, (64, env.observation_size))
+    y32, y16 = _mlp(a0, obs, jnp.tanh), _mlp(a0, obs, jnp.tanh, jnp.bfloat16)
+    assert y16.dtype == jnp.float32
+    err = float(jnp.max(jnp.abs(y16 - y32)) / jnp.max(jnp.abs(y32)))
+    assert 0.0 < err < 0.05, err  # bfloat16 differs (8-bit mantissa) but not by much
+    tr16 = make_train(b16, env)
+    runs = [train_many(b16, env, jnp.stack([K0, K1]), SDOParams.stack([BASE, BASE]), params["base"],
+                       num_updates=CHUNK, trainer=tr16) for _ in range(2)]
+    assert runs[0].failures == [None, None]
+    assert jax.tree.leaves(runs[0].runner.params)[0].dtype == jnp.float32
+    assert _equal(runs[0].runner.params, runs[1].runner.params)  # a seed fixes a run
+    assert not _equal(runs[0].runner.params, baseline_run.runner.params)  # the dtype is used
+    r = np.array([row["train/mimic_reward"] for row in runs[0].metrics[0]])
+    r32 = np.array([row["train/mimic_reward"] for row in baseline_run.metrics[0]])
+    assert np.all(np.isfinite(r)) and np.allclose(r, r32, atol=0.05), (r, r32)

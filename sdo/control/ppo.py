@@ -71,19 +71,33 @@ def _init_mlp(key, sizes: Sequence[int], out_gain: float):
     return layers
 
 
-def _mlp(layers, x, act):
+def _mlp(layers, x, act, dtype=None):
+    """The MLP; with ``dtype`` (``PPOConfig.compute_dtype`` = bfloat16) its products and hidden
+    activations run in that dtype, the products accumulated in float32 and the output float32, while the
+    parameters (and so Adam's state and the gradients) stay float32."""
+    if dtype is None:
+        for layer in layers[:-1]:
+            x = act(x @ layer["w"] + layer["b"])
+        return x @ layers[-1]["w"] + layers[-1]["b"]
+    x = x.astype(dtype)
     for layer in layers[:-1]:
-        x = act(x @ layer["w"] + layer["b"])
-    return x @ layers[-1]["w"] + layers[-1]["b"]
+        h = jnp.dot(x, layer["w"].astype(dtype), preferred_element_type=jnp.float32) + layer["b"]
+        x = act(h.astype(dtype))
+    return jnp.dot(x, layers[-1]["w"].astype(dtype), preferred_element_type=jnp.float32) + layers[-1]["b"]
 
 
 def _act(cfg: PPOConfig):
     return jnp.tanh if cfg.activation == "tanh" else jax.nn.relu
 
 
+def _dtype(cfg: PPOConfig):
+    """The MLPs' compute dtype: None (float32 throughout, the default) or bfloat16."""
+    return jnp.bfloat16 if cfg.compute_dtype == "bfloat16" else None
+
+
 def actor_mean(cfg: PPOConfig, actor_params, obs):
     """The deterministic (mean) action of the policy for normalised observations."""
-    return _mlp(actor_params, obs, _act(cfg))
+    return _mlp(actor_params, obs, _act(cfg), _dtype(cfg))
 
 
 def _gauss_logp(x, mean, std):
@@ -171,7 +185,7 @@ class Trainer:
         ``(carry, traj)`` with ``carry = (params, env_state, obs_stats, ret_stats, ret_acc, rng)``."""
         cfg, env = self.cfg, self.env
         p = env.params if env_params is None else env_params
-        act = _act(cfg)
+        act, dt = _act(cfg), _dtype(cfg)
         std = jnp.float32(cfg.action_std)
         v_step = jax.vmap(env.step, in_axes=(0, 0, None, None))
 
@@ -183,8 +197,8 @@ class Trainer:
                 obs = normalize_obs(obs_stats, obs_raw)
             else:
                 obs = obs_raw
-            mean = _mlp(params["actor"], obs, act)
-            value = _mlp(params["critic"], obs, act)[:, 0]
+            mean = _mlp(params["actor"], obs, act, dt)
+            value = _mlp(params["critic"], obs, act, dt)[:, 0]
             rng, k = jax.random.split(rng)
             action = mean + std * jax.random.normal(k, mean.shape)
             logp = _gauss_logp(action, mean, std)
@@ -208,11 +222,11 @@ class Trainer:
         """GAE and ``update_epochs`` x ``num_minibatches`` clipped-surrogate steps on a :meth:`rollout`'s
         ``(carry, traj)``: ``(runner after the update, metrics)``."""
         cfg = self.cfg
-        act = _act(cfg)
+        act, dt = _act(cfg), _dtype(cfg)
         std = jnp.float32(cfg.action_std)
         params, env_state, obs_stats, ret_stats, ret_acc, rng = carry
         last_obs = normalize_obs(obs_stats, env_state.obs) if cfg.normalize_obs else env_state.obs
-        last_val = _mlp(params["critic"], last_obs, act)[:, 0]
+        last_val = _mlp(params["critic"], last_obs, act, dt)[:, 0]
 
         def gae_step(carry, tr):
             gae, next_value = carry
@@ -231,12 +245,12 @@ class Trainer:
 
         def loss_fn(prm, mb):
             obs, action, old_logp, old_v, a, tgt = mb
-            mean = _mlp(prm["actor"], obs, act)
+            mean = _mlp(prm["actor"], obs, act, dt)
             logp = _gauss_logp(action, mean, std)
             ratio = jnp.exp(logp - old_logp)
             a = (a - a.mean()) / (a.std() + 1e-8)
             pg = -jnp.mean(jnp.minimum(ratio * a, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * a))
-            v = _mlp(prm["critic"], obs, act)[:, 0]
+            v = _mlp(prm["critic"], obs, act, dt)[:, 0]
             if cfg.clip_value:
                 v_c = old_v + jnp.clip(v - old_v, -cfg.clip_eps, cfg.clip_eps)
                 v_loss = 0.5 * jnp.mean(jnp.maximum((v - tgt) ** 2, (v_c - tgt) ** 2))
