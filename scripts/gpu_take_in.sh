@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Take in what one GPU call of a multi-call study brought back (scripts/gpu_call.sh with CKPT=1):
+#   bash scripts/gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]
+# FROM holds the call's files (store.tar.gz, policies.tar.gz, logs.tar.gz, ckpt.part.NN); STORE_PARENT
+# is the folder whose runs/ is the local run store. Everything is checked before anything is touched:
+# each archive must be whole (gzip -t) and the checkpoint parts must make one tar. Then
+#   - the call's store is unpacked over STORE_PARENT/runs (newer run files replace older ones; the
+#     dataset and predictor weights the call left out stay),
+#   - the call's policies go to gpu_policies/CALL_NAME.tar.gz and are unpacked into the store too,
+#   - its logs go to gpu_calls/CALL_NAME/,
+#   - its checkpoint parts replace gpu_ckpt/ (they are the newest checkpoint of every run still training),
+#   - gpu_store/store.tar.gz is rebuilt from the local store (without checkpoints and policies): what
+#     the next call carries.
+# All of gpu_policies/, gpu_calls/, gpu_ckpt/ and gpu_store/ are git-ignored.
+set -euo pipefail
+from=${1:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
+parent=${2:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
+name=${3:-$(date -u +%Y%m%d-%H%M%S)}
+[ -f "$from/store.tar.gz" ] || { echo "error: $from/store.tar.gz: no such file (the call finished no stage?)" >&2; exit 2; }
+for f in "$from"/*.tar.gz; do
+  gzip -t "$f" 2>/dev/null || { echo "error: $f: not a whole gzip archive" >&2; exit 2; }
+done
+parts=$(ls "$from"/ckpt.part.* 2>/dev/null || true)
+if [ -n "$parts" ]; then
+  # shellcheck disable=SC2086
+  cat $parts | tar -tf - > /dev/null 2>&1 || { echo "error: $from/ckpt.part.*: the parts do not make one archive" >&2; exit 2; }
+fi
+mkdir -p "$parent/runs" gpu_policies "gpu_calls/$name" gpu_ckpt gpu_store
+tar -xzf "$from/store.tar.gz" -C "$parent"
+if [ -f "$from/policies.tar.gz" ]; then
+  cp "$from/policies.tar.gz" "gpu_policies/$name.tar.gz.tmp" && mv "gpu_policies/$name.tar.gz.tmp" "gpu_policies/$name.tar.gz"
+  tar -xzf "$from/policies.tar.gz" -C "$parent"
+fi
+[ -f "$from/logs.tar.gz" ] && tar -xzf "$from/logs.tar.gz" -C "gpu_calls/$name"
+if [ -n "$parts" ]; then
+  tmp=$(mktemp -d)
+  # shellcheck disable=SC2086
+  cp $parts "$tmp/" && rm -f gpu_ckpt/ckpt.part.* && mv "$tmp"/ckpt.part.* gpu_ckpt/ && rmdir "$tmp"
+fi
+(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
+mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
+echo "taken in: $name ($(ls "$parent/runs" | wc -l) runs in $parent/runs; $(ls gpu_ckpt/ckpt.part.* 2>/dev/null | wc -l) checkpoint part(s);" \
+  "gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1))"
