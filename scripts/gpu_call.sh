@@ -15,7 +15,9 @@
 # SPEC (default experiments/gpu.yaml) picks the study; a spec with `backend: warp` unpacks the staged
 # warp-lang first (scripts/warp_site.sh; the staging calls are in gpu_warp_call.sh's header).
 # CKPT=1 also brings back the newest checkpoint of every run this call trained, as
-# $OUT/ckpt.part.NN (a tar split into 15 MiB parts); the next call restores them from the carried
+# $OUT/ckpt.part.NN (a tar split into 15 MiB parts, with ckpt.sha256; the first three parts come back
+# with the call, the rest with scripts/gpu_ckpt_rest.sh made next on the same warm machine, since a call
+# brings back at most 64 MiB in all); the next call restores them from the carried
 # gpu_ckpt/ckpt.part.* and from /root/stage/ckpt.part.* (parts copied there by earlier calls on the
 # same warm machine), so a run too long for one call resumes across calls and days.
 #   reeval   scripts/reevaluate.py on REEVAL_STAGE's (default formal) stored policies with 512 envs and
@@ -106,16 +108,22 @@ for st in "${ONLY[@]}"; do
     && mv "$OUT/policies.tar.gz.tmp" "$OUT/policies.tar.gz")
   if [ -n "${CKPT:-}" ]; then  # the newest checkpoint of each run this call wrote one for
     (cd $STORE && find runs -path '*/checkpoints/ckpt-*.bin' -newer "$OUT/gpu.txt" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
-      | sort > "$OUT/ckpt.list" && rm -f "$OUT"/ckpt.part.* && tar -cf - -T "$OUT/ckpt.list" | split -b 15M -d -a 2 - "$OUT/ckpt.part.")
-    n=$(ls "$OUT"/ckpt.part.* 2>/dev/null | wc -l)
-    echo "checkpoints: $(wc -l < "$OUT/ckpt.list") run(s) in $n part(s)" | tee -a "$OUT/wall.txt"
-    [ "$n" -le 5 ] || echo "warning: $n checkpoint parts: more than a call brings back beside the store, policies and logs (8 files)" | tee -a "$OUT/wall.txt"
+      | sort > "$OUT/ckpt.list" && rm -rf /tmp/ckpt_parts && mkdir -p /tmp/ckpt_parts \
+      && tar -cf - -T "$OUT/ckpt.list" | split -b 15M -d -a 2 - /tmp/ckpt_parts/ckpt.part.)
+    n=$(ls /tmp/ckpt_parts/ckpt.part.* 2>/dev/null | wc -l)
+    (cd /tmp/ckpt_parts && sha256sum ckpt.part.* > "$OUT/ckpt.sha256")
+    # a call brings back 64 MiB in all: the first three parts come back now, the rest with the
+    # next command on the same warm machine, `bash scripts/gpu_ckpt_rest.sh` (nothing carried)
+    rm -f "$OUT"/ckpt.part.*
+    for f in $(ls /tmp/ckpt_parts/ckpt.part.* 2>/dev/null | head -3); do cp "$f" "$OUT/"; done
+    echo "checkpoints: $(wc -l < "$OUT/ckpt.list") run(s) in $n part(s), $(ls "$OUT"/ckpt.part.* 2>/dev/null | wc -l) back now" | tee -a "$OUT/wall.txt"
+    [ "$n" -le 3 ] || echo "the other $((n - 3)) part(s): run scripts/gpu_ckpt_rest.sh next, before the machine goes (~30 s)" | tee -a "$OUT/wall.txt"
   fi
 done
 ls -la "$OUT"
 # at most 8 files come back from a call: with checkpoint parts, the small text files travel as one archive
 if [ -n "${CKPT:-}" ]; then
-  (cd "$OUT" && find . -maxdepth 1 -type f \( -name '*.txt' -o -name '*.log' -o -name ckpt.list \) | sort > /tmp/logs.list \
+  (cd "$OUT" && find . -maxdepth 1 -type f \( -name '*.txt' -o -name '*.log' -o -name ckpt.list -o -name ckpt.sha256 \) | sort > /tmp/logs.list \
     && tar -czf /tmp/logs.tar.gz -T /tmp/logs.list && mv /tmp/logs.tar.gz logs.tar.gz && xargs rm -f < /tmp/logs.list)
 fi
 for extra in "${@:2}"; do

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Take in what one GPU call of a multi-call study brought back (scripts/gpu_call.sh with CKPT=1):
 #   bash scripts/gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]
+#   REST=DIR bash scripts/gpu_take_in.sh ...   (DIR: what scripts/gpu_ckpt_rest.sh brought back)
 # FROM holds the call's files (store.tar.gz, policies.tar.gz, logs.tar.gz, ckpt.part.NN); STORE_PARENT
 # is the folder whose runs/ is the local run store. Everything is checked before anything is touched:
 # each archive must be whole (gzip -t) and the checkpoint parts must make one tar. Then
@@ -20,7 +21,16 @@ name=${3:-$(date -u +%Y%m%d-%H%M%S)}
 for f in "$from"/*.tar.gz; do
   gzip -t "$f" 2>/dev/null || { echo "error: $f: not a whole gzip archive" >&2; exit 2; }
 done
-parts=$(ls "$from"/ckpt.part.* 2>/dev/null || true)
+parts=$(ls "$from"/ckpt.part.* ${REST:+"$REST"/ckpt.part.*} 2>/dev/null | awk -F/ '{print $NF" "$0}' | sort -u -k1,1 | cut -d' ' -f2 || true)
+sums=$(tar -xzf "$from/logs.tar.gz" -O ./ckpt.sha256 2>/dev/null || true)
+if [ -n "$sums" ]; then  # every part the call made, each with its sha256
+  want=$(echo "$sums" | wc -l); have=$(echo "$parts" | grep -c part || true)
+  [ "$have" -eq "$want" ] || { echo "error: $have of the call's $want checkpoint parts are here (REST=DIR from scripts/gpu_ckpt_rest.sh?)" >&2; exit 2; }
+  for f in $parts; do
+    echo "$sums" | grep -q "^$(sha256sum "$f" | cut -d' ' -f1)  $(basename "$f")$" \
+      || { echo "error: $f: its sha256 is not the call's" >&2; exit 2; }
+  done
+fi
 if [ -n "$parts" ]; then
   # shellcheck disable=SC2086
   cat $parts | tar -tf - > /dev/null 2>&1 || { echo "error: $from/ckpt.part.*: the parts do not make one archive" >&2; exit 2; }
