@@ -1,0 +1,47 @@
+"""benchmarks/agreement_probe.py: its split of d_state into Eqs. 15-17's parts and its summary."""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import agreement_probe as probe  # noqa: E402
+
+from sdo import reward as R  # noqa: E402
+
+
+@pytest.mark.parametrize("w", [(1.0, 1.0, 1.0), (2.0, 0.5, 3.0), (0.0, 1.0, 0.0)])
+def test_parts_add_up_to_eq18(w):
+    rng = np.random.default_rng(0)
+    nq, nv, B = 14, 13, 6
+    q, q_hat = rng.normal(size=(B, nq)), rng.normal(size=(B, nq))
+    qd, qd_hat = rng.normal(size=(B, nv)), rng.normal(size=(B, nv))
+    s_q, s_qd = rng.uniform(0.1, 1.0, nq), rng.uniform(0.5, 2.0, nv)
+    pos_idx = np.r_[0:3, 7:nq]
+    quat_idx = np.array([[3, 4, 5, 6]])
+    parts = probe._parts(R, q, qd, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx, w)
+    whole = R.state_distance(q, qd, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx, w)
+    np.testing.assert_allclose(sum(parts), whole, rtol=1e-12)
+    # each part is its own channel: the velocity part moves with qd alone
+    parts2 = probe._parts(R, q, qd + 1.0, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx, w)
+    np.testing.assert_allclose(parts2[0], parts[0])
+    np.testing.assert_allclose(parts2[2], parts[2])
+    assert w[1] == 0.0 or not np.allclose(parts2[1], parts[1])
+
+
+def test_summary():
+    d_pos, d_vel, d_rot = np.array([1.0, 2.0, 3.0]), np.array([0.0, 1.0, 5.0]), np.array([0.5, 0.5, 0.5])
+    d = d_pos + d_vel + d_rot
+    row = probe.summarize("x", d_pos, d_vel, d_rot, np.exp(-d / 0.5), [0.5, 4.0], 0.5)
+    assert row["median_d_state"] == pytest.approx(3.5)
+    assert math.exp(-row["median_d_state"] / row["tau_for_median_agreement_half"]) == pytest.approx(0.5)
+    assert row["mean_agreement"]["4.0"] == pytest.approx(np.mean(np.exp(-d / 4.0)))
+    assert sum(row["share_of_d"].values()) == pytest.approx(1.0)
+    assert row["max_abs_diff_to_env_agreement"] == pytest.approx(0.0, abs=1e-15)
+    # an env that reports another agreement shows up in the check
+    bad = probe.summarize("x", d_pos, d_vel, d_rot, np.exp(-d / 0.5) + 0.1, [0.5], 0.5)
+    assert bad["max_abs_diff_to_env_agreement"] == pytest.approx(0.1)
