@@ -43,7 +43,11 @@ def _parts(reward, q, qd, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx, w):
                                        tuple(w[i] if j == i else 0.0 for j in range(3))) for i in range(3))
 
 
-def summarize(name: str, d_pos, d_vel, d_rot, a_env, taus, tau_run) -> dict:
+def summarize(name: str, d_pos, d_vel, d_rot, a_env, taus, tau_run, vel_dof=None, dof_names=None,
+              top: int = 8) -> dict:
+    """One policy's row. ``vel_dof`` (steps, nv): each velocity's squared normalised error, whose mean
+    over the nv velocities is Eq. 16's d_vel; the ``top`` velocities with the largest share of it
+    are listed by name."""
     d = d_pos + d_vel + d_rot
     med = float(np.median(d))
     row = dict(policy=name, steps=int(d.size), median_d_state=med, mean_d_state=float(d.mean()),
@@ -53,6 +57,11 @@ def summarize(name: str, d_pos, d_vel, d_rot, a_env, taus, tau_run) -> dict:
                                rot=float(d_rot.sum() / d.sum())),
                mean_agreement={str(t): float(np.mean(np.exp(-d / t))) for t in taus},
                tau_for_median_agreement_half=med / math.log(2.0))
+    if vel_dof is not None and vel_dof.size:
+        share = vel_dof.sum(axis=0) / max(vel_dof.sum(), 1e-30)
+        order = np.argsort(-share)[:top]
+        names = dof_names or [str(i) for i in range(vel_dof.shape[1])]
+        row["d_vel_share_by_velocity"] = {names[i]: float(share[i]) for i in order}
     if a_env is not None:
         mine = np.exp(-d / tau_run)
         row["env_agreement_mean"] = float(np.mean(a_env))
@@ -105,6 +114,14 @@ def main(argv=None) -> dict:
     p = env.params
     w = (sdo_cfg.w_pos, sdo_cfg.w_vel, sdo_cfg.w_rot)
     sdo = SDOParams.from_config(sdo_cfg)
+    import mujoco  # noqa: PLC0415
+
+    mj = mujoco.MjModel.from_xml_string(ds.model_xml)
+    dof_names = []
+    for i in range(mj.nv):  # a free joint's six velocities are <name>_0 .. <name>_5
+        j = int(mj.dof_jntid[i])
+        n_j = int(np.sum(mj.dof_jntid == j))
+        dof_names.append(mj.joint(j).name + (f"_{i - int(mj.jnt_dofadr[j])}" if n_j > 1 else ""))
     rows = []
 
     # the reference itself, every valid frame of every reference
@@ -137,18 +154,20 @@ def main(argv=None) -> dict:
                 parts = jax.vmap(lambda q, qd, tr, tt: jnp.stack(_parts(
                     R, q, qd, p.prior_qpos[tr, tt], p.prior_qvel[tr, tt], p.s_q, p.s_qd, env.pos_idx,
                     env.quat_idx, w)))(s.data.qpos, s.data.qvel, traj, t)
+                e_vel = (s.data.qvel - p.prior_qvel[traj, t]) / (p.s_qd + R.EPS)
                 # a step that ended its episode returns the reset state: its parts are not the landed state's
                 keep = alive & (s.done < 0.5) & p.valid[traj, t]
                 alive = alive & (s.done < 0.5)
-                return (s, alive), (parts, s.metrics["a"], keep)
+                return (s, alive), (parts, s.metrics["a"], keep, w[1] * e_vel**2)
 
             _, out = jax.lax.scan(body, (s0, jnp.ones(a.envs, bool)), jnp.arange(a.steps))
             return out
 
-        parts, a_env, keep = (np.asarray(x) for x in jax.block_until_ready(run(keys)))
+        parts, a_env, keep, vel = (np.asarray(x) for x in jax.block_until_ready(run(keys)))
         m = keep.reshape(-1)
         parts = parts.reshape(-1, 3)[m]
-        return parts[:, 0], parts[:, 1], parts[:, 2], a_env.reshape(-1)[m]
+        return dict(d_pos=parts[:, 0], d_vel=parts[:, 1], d_rot=parts[:, 2], a_env=a_env.reshape(-1)[m],
+                    vel_dof=vel.reshape(-1, vel.shape[-1])[m])
 
     kp, kd = (float(x) for x in a.gains.split(":"))
 
@@ -165,7 +184,7 @@ def main(argv=None) -> dict:
     for name, pol in (("zero torque", zero), (f"PD tracker kp={kp:g} kd={kd:g}", pd)):
         for sd in (0.0, noise) if noise > 0 else (0.0,):
             label = name if sd == 0 else f"{name} + action noise {sd:g}"
-            rows.append(summarize(label, *rollout(pol, sd), taus, sdo_cfg.tau_distance))
+            rows.append(summarize(label, **rollout(pol, sd), taus=taus, tau_run=sdo_cfg.tau_distance, dof_names=dof_names))
             print(f"{label}: median d_state {rows[-1]['median_d_state']:.3f}", flush=True)
 
     for run_dir in a.checkpoint:
@@ -209,7 +228,8 @@ def main(argv=None) -> dict:
         base = f"{meta.get('condition', run_dir.name)} seed {meta.get('seed')} at update {step}"
         for sd in (0.0, ppo.action_std):
             label = base if sd == 0 else f"{base}, sampled (std {sd:g}, as in training)"
-            rows.append(summarize(label, *rollout(policy, sd), taus, sdo_cfg.tau_distance))
+            rows.append(summarize(label, **rollout(policy, sd), taus=taus, tau_run=sdo_cfg.tau_distance,
+                                  dof_names=dof_names))
             rows[-1]["run"] = run_dir.name
             print(f"{label}: median d_state {rows[-1]['median_d_state']:.3f}", flush=True)
 
@@ -223,6 +243,9 @@ def main(argv=None) -> dict:
     path = a.out or ROOT / "reports" / "bench" / "agreement_probe.json"
     atomic_write(path, json.dumps(out, indent=1))
     for r in rows:
+        if "d_vel_share_by_velocity" in r:
+            top = ", ".join(f"{k} {v:.0%}" for k, v in list(r["d_vel_share_by_velocity"].items())[:4])
+            print(f"  {r['policy']}: d_vel from {top}")
         print(f"{r['policy']:<40s} median d {r['median_d_state']:9.3f} (pos {r['median_d_pos']:.3f}, "
               f"vel {r['median_d_vel']:.3f}, rot {r['median_d_rot']:.3f})  mean a@{taus[0]:g} "
               f"{r['mean_agreement'][str(taus[0])]:.2e}  tau for a=0.5 {r['tau_for_median_agreement_half']:.2f}")

@@ -45,3 +45,12 @@ def test_summary():
     # an env that reports another agreement shows up in the check
     bad = probe.summarize("x", d_pos, d_vel, d_rot, np.exp(-d / 0.5) + 0.1, [0.5], 0.5)
     assert bad["max_abs_diff_to_env_agreement"] == pytest.approx(0.1)
+
+
+def test_velocity_shares_name_the_noisy_joints():
+    vel = np.zeros((4, 3))
+    vel[:, 1] = 3.0
+    vel[:, 2] = 1.0
+    row = probe.summarize("x", np.zeros(4), vel.mean(axis=1), np.zeros(4), None, [0.5], 0.5, vel_dof=vel,
+                          dof_names=["root_0", "neck_x", "elbow"], top=2)
+    assert row["d_vel_share_by_velocity"] == {"neck_x": pytest.approx(0.75), "elbow": pytest.approx(0.25)}
