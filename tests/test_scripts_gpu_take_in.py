@@ -1,0 +1,89 @@
+"""scripts/gpu_take_in.sh: a GPU call's files are checked whole before anything is taken in."""
+from __future__ import annotations
+
+import hashlib
+import io
+import shutil
+import subprocess
+import tarfile
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "gpu_take_in.sh"
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+
+
+def _tgz(path: Path, files: dict[str, bytes]) -> None:
+    with tarfile.open(path, "w:gz") as t:
+        for name, data in files.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            t.addfile(info, io.BytesIO(data))
+
+
+def _call(tmp: Path, n_parts: int = 3):
+    """A fake call's files: a store with one run, logs with the parts' sums, a checkpoint tar in parts."""
+    src = tmp / "call"
+    src.mkdir()
+    _tgz(src / "store.tar.gz", {"runs/abc/status.json": b'{"status": "partial"}'})
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as t:
+        data = bytes(range(256)) * 400
+        info = tarfile.TarInfo("runs/abc/checkpoints/ckpt-000000000120.bin")
+        info.size = len(data)
+        t.addfile(info, io.BytesIO(data))
+    raw = buf.getvalue()
+    step = -(-len(raw) // n_parts)
+    parts = {f"ckpt.part.{i:02d}": raw[i * step:(i + 1) * step] for i in range(n_parts)}
+    sums = "".join(f"{hashlib.sha256(b).hexdigest()}  {n}\n" for n, b in parts.items())
+    _tgz(src / "logs.tar.gz", {"./ckpt.sha256": sums.encode(), "./wall.txt": b"stage formal wall: 570 s\n"})
+    return src, parts
+
+
+def _run(cwd: Path, *args: str, env: dict | None = None):
+    return subprocess.run(["bash", str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True,
+                          env={"PATH": "/usr/bin:/bin", **(env or {})}, timeout=60)
+
+
+def test_takes_in_a_whole_call(tmp_path):
+    src, parts = _call(tmp_path)
+    rest = tmp_path / "rest"
+    rest.mkdir()
+    for i, (name, b) in enumerate(parts.items()):
+        (src if i < 2 else rest).joinpath(name).write_bytes(b)
+    work = tmp_path / "repo"
+    work.mkdir()
+    r = _run(work, str(src), str(tmp_path / "local"), "c1")
+    assert r.returncode == 2 and "2 of the call's 3 checkpoint parts" in r.stderr
+    assert not (work / "gpu_ckpt").exists() and not (tmp_path / "local").exists()  # nothing half-done
+    r = _run(work, str(src), str(tmp_path / "local"), "c1", env={"REST": str(rest)})
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "local" / "runs" / "abc" / "status.json").is_file()
+    assert sorted(p.name for p in (work / "gpu_ckpt").iterdir()) == sorted(parts)
+    assert (work / "gpu_calls" / "c1" / "wall.txt").is_file()
+    with tarfile.open(work / "gpu_store" / "store.tar.gz") as t:
+        assert "runs/abc/status.json" in t.getnames()
+
+
+def test_refuses_a_part_that_is_not_the_calls(tmp_path):
+    src, parts = _call(tmp_path)
+    for name, b in parts.items():
+        (src / name).write_bytes(b)
+    (src / "ckpt.part.01").write_bytes(parts["ckpt.part.01"][:-1] + b"\0")
+    work = tmp_path / "repo"
+    work.mkdir()
+    r = _run(work, str(src), str(tmp_path / "local"))
+    assert r.returncode == 2 and "ckpt.part.01" in r.stderr and "sha256" in r.stderr
+    assert not (work / "gpu_ckpt").exists()
+
+
+def test_refuses_a_torn_archive(tmp_path):
+    src, parts = _call(tmp_path)
+    for name, b in parts.items():
+        (src / name).write_bytes(b)
+    (src / "store.tar.gz").write_bytes((src / "store.tar.gz").read_bytes()[:20])
+    work = tmp_path / "repo"
+    work.mkdir()
+    r = _run(work, str(src), str(tmp_path / "local"))
+    assert r.returncode == 2 and "store.tar.gz" in r.stderr
