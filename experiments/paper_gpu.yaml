@@ -21,6 +21,10 @@
 #   endpoint   primary: eval return (common evaluator, beta_eval = 0), two-sided paired t, alpha 0.05;
 #              secondary: the exact Wilcoxon signed-rank test; the family {return, episode length} is
 #              Holm-adjusted. No seed is dropped; a run that fails is reported as failed, not replaced.
+#   2026-12-20, before any powered run: at Eq. 23's tau_distance (0.5) PPO's sampled states earn
+#              agreement ~1e-12 (benchmarks/agreement_probe.py), so the sdo arm's bonus is ~1e-11 a
+#              step and this design would compare the baseline with itself. Whether the lock is
+#              amended first is the decision in paper_gpu_plan.md; this text will say which.
 study: sdo-paper-gpu
 stages:
   - kind: validation
