@@ -69,8 +69,8 @@ def _stage_line(row: Mapping[str, Any]) -> str:
 
 
 def _paired(formal: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, list] | None:
-    if formal.empty:
-        return None
+    if formal.empty or not {"seed", "condition", "eval_return"} <= set(formal.columns):
+        return None  # e.g. only planned runs, none evaluated yet
     wide = formal.pivot_table(index="seed", columns="condition", values="eval_return", aggfunc="first")
     if not {"baseline", "sdo"} <= set(wide.columns):
         return None

@@ -237,3 +237,15 @@ def test_a_build_that_loses_the_powered_comparison_does_not_replace_the_report(t
     # a build with both comparisons replaces it
     again = build_report(with_powered(base, powered_rows(seed=8)), out, study="demo", provenance={}, n_boot=NB)
     assert again.kept_previous is None and again.out_dir == out
+
+
+def test_headline_of_a_study_with_no_control_run_evaluated_yet():
+    # the prior's stages done, the formal-kind stages only planned: no eval_return column at all
+    runs = pd.DataFrame({"stage": ["data", "formal", "formal", "powered"],
+                         "kind": ["dataset", "formal", "formal", "formal"],
+                         "condition": [None, "baseline", "sdo", "baseline"],
+                         "seed": [0, 0, 0, 100], "status": ["done", "todo", "todo", "todo"]})
+    h = build_headline(StudyTables(runs=runs), "s")
+    got = [ln for ln in h.lines if ln.startswith("paired result")]
+    assert got == ["paired result: not available (no finished baseline/sdo pair in the formal stage)",
+                   "paired result (powered): not available (no finished baseline/sdo pair in the powered stage)"]
