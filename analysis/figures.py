@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -91,12 +91,15 @@ def _matches_lock(row, lock: dict | None, params: Sequence[str]) -> bool:
 
 
 # ------------------------------------------------------------------------------------------ Fig. 3
-def fig_validation_candidates(runs: pd.DataFrame, lock: dict | None = None, *, metric: str = "eval_return") -> Figure:
+def fig_validation_candidates(runs: pd.DataFrame, lock: dict | None = None, *, metric: str = "eval_return",
+                              stage_locks: Mapping[str, dict] | None = None) -> Figure:
     """Fig. 3: repeated three-seed validation candidates.
 
     One column per (stage, configuration) of the swept parameters present in ``runs``; each seed's
     deterministic return is a point, the candidate mean a horizontal bar with ± sd, and the
-    configuration equal to ``lock`` is marked with a diamond at its mean.
+    configuration equal to ``lock`` is marked with a diamond at its mean. With ``stage_locks``
+    (stage name -> locked values), each stage is marked by its own lock instead (a stage not listed:
+    no diamond), so a study with several sweeps marks each sweep's choice and no other.
     """
     _require(runs, ["seed", metric], "Fig. 3 (validation runs)")
     params = [p for p in SWEEP_PARAMS if p in runs.columns and runs[p].notna().any()]
@@ -123,7 +126,8 @@ def fig_validation_candidates(runs: pd.DataFrame, lock: dict | None = None, *, m
         sd = float(np.std(vals, ddof=1)) if vals.size > 1 else 0.0
         ax.errorbar(i, m, yerr=sd, fmt="_", color="#2166ac", markersize=16, capsize=3, zorder=3,
                     label="mean ± sd" if i == 0 else None)
-        if _matches_lock(row, lock, params):
+        mark = stage_locks.get(str(row.get("stage"))) if stage_locks else lock
+        if _matches_lock(row, mark, params):
             ax.scatter([i], [m], marker="D", s=90, color="#b2182b", edgecolor="black", zorder=4,
                        label=None if locked_seen else "locked configuration (mean)", gid="locked")
             locked_seen = True
@@ -138,7 +142,7 @@ def fig_validation_candidates(runs: pd.DataFrame, lock: dict | None = None, *, m
         " (fixed: " + config_label(summary[0][0], fixed) + ")" if fixed else ""))
     ax.set_ylabel("deterministic return (β_eval = 0)")
     title = "Fig. 3  Validation candidates (per-seed returns)"
-    if lock and not locked_seen:
+    if (lock or stage_locks) and not locked_seen:
         title += " — locked configuration not among candidates"
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)

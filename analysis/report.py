@@ -479,14 +479,47 @@ def _fig3_validation(tables: StudyTables, runs: pd.DataFrame, missing: list[str]
         return []
     cols = ["stage", "condition", "seed", "eval_return", *F.SWEEP_PARAMS]
     val_in = canonical_order(_coerce_seed(val[cols]))
-    if not tables.lock:
+    stage_locks = _stage_locks(tables, set(val_in["stage"].astype(str)))
+    if not tables.lock and not stage_locks:
         missing.append("lock: no locked configuration recorded; Fig. 3 drawn without the diamond")
     lock = dict(tables.lock) if tables.lock else None
+    caption = ("Repeated multi-seed validation candidates (points: seeds; bars: mean ± sd); the diamond marks "
+               "the configuration locked before the formal study.")
+    if len(stage_locks) > 1:
+        caption = ("Repeated multi-seed validation candidates of each sweep (points: seeds; bars: mean ± sd); "
+                   "the diamond marks each sweep's own locked configuration.")
+    if stage_locks:  # the figure's inputs include the per-stage locks only where there are any
+        return [_figure_artifact(
+            "fig3_validation", "Fig. 3 — validation candidates", caption,
+            (val_in, lock, stage_locks), lambda: F.fig_validation_candidates(val_in, lock, stage_locks=stage_locks))]
     return [_figure_artifact(
-        "fig3_validation", "Fig. 3 — validation candidates",
-        "Repeated multi-seed validation candidates (points: seeds; bars: mean ± sd); the diamond marks "
-        "the configuration locked before the formal study.",
+        "fig3_validation", "Fig. 3 — validation candidates", caption,
         (val_in, lock), lambda: F.fig_validation_candidates(val_in, lock))]
+
+
+def _stage_locks(tables: StudyTables, stages: set[str]) -> dict[str, dict]:
+    """Each of ``stages``' locked values, read from the stages table's ``locked`` column
+    ("beta=0.05, tau_distance=16, ..."); stages without a recorded lock are left out."""
+    st = tables.stages
+    if st is None or not len(st) or not {"stage", "locked"} <= set(st.columns):
+        return {}
+    out: dict[str, dict] = {}
+    for _, row in st.iterrows():
+        name, text = str(row["stage"]), row["locked"]
+        if name not in stages or not isinstance(text, str) or not text.strip():
+            continue
+        vals: dict[str, Any] = {}
+        for part in text.split(","):
+            k, sep, v = part.strip().partition("=")
+            if not sep:
+                continue
+            try:
+                vals[k.strip()] = float(v)
+            except ValueError:
+                vals[k.strip()] = v.strip()
+        if vals:
+            out[name] = vals
+    return out
 
 
 def _fig4_spearman(tables: StudyTables, missing: list[str]) -> list[_Artifact]:

@@ -45,6 +45,20 @@ def test_fig3_validation_with_lock(st, tmp_path):
     assert "not among candidates" in fig2.axes[0].get_title()
 
 
+def test_fig3_marks_each_sweep_by_its_own_lock(st, tmp_path):
+    val = st.runs[st.runs["kind"] == "validation"]
+    fine = {"beta": 0.1, "lambda_ref": 1.0, "tau_energy": 1.0, "tau_distance": 0.5}
+    fig = F.fig_validation_candidates(val, st.lock, stage_locks={"validation_fine": fine})
+    (ax,) = _check(fig, tmp_path, "fig3_own")
+    diamonds = [c for c in ax.collections if c.get_gid() == "locked"]
+    assert len(diamonds) == 1  # the coarse stage has no lock of its own: no diamond, not st.lock's
+    labels = [t.get_text() for t in ax.get_xticklabels()]
+    x = float(diamonds[0].get_offsets()[0][0])
+    assert labels[round(x)].startswith("validation_fine: ") and "β=0.1" in labels[round(x)]
+    both = F.fig_validation_candidates(val, None, stage_locks={"validation_fine": fine, "validation_coarse": st.lock})
+    assert len([c for c in both.axes[0].collections if c.get_gid() == "locked"]) == 2
+
+
 def test_fig4_spearman(st, tmp_path):
     fig = F.fig_spearman(st.spearman)
     (ax,) = _check(fig, tmp_path, "fig4")

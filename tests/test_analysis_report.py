@@ -195,3 +195,21 @@ def test_report_warns_when_the_energy_bootstrap_has_too_few_blocks(tmp_path):
     enough = dataclasses.replace(st, spearman=st.spearman.assign(blocks=12))
     res = build_report(enough, tmp_path / "ok", study="demo", provenance={}, n_boot=NB)
     assert not any("block bootstrap" in m for m in res.missing)
+
+
+def test_fig3_reads_each_sweeps_lock_from_the_stages_table(tmp_path):
+    from analysis.report import _stage_locks
+    base = synth_tables(0)
+    stages = pd.DataFrame({"stage": ["paper_lock", "validation_coarse", "validation_fine"],
+                           "kind": ["validation"] * 3,
+                           "locked": ["beta=0.05, lambda_ref=2, tau_distance=0.5, tau_energy=1", "",
+                                      "beta=0.1, lambda_ref=1, tau_distance=0.5, tau_energy=1"]})
+    tables = dataclasses.replace(base, stages=stages)
+    # paper_lock has no runs, the coarse stage no lock: only the fine stage's own lock is read
+    assert _stage_locks(tables, {"validation_coarse", "validation_fine"}) == {
+        "validation_fine": {"beta": 0.1, "lambda_ref": 1.0, "tau_distance": 0.5, "tau_energy": 1.0}}
+    r1 = build_report(base, tmp_path, study="demo", provenance={}, n_boot=NB)
+    assert "fig3_validation" in r1.built
+    r2 = build_report(tables, tmp_path, study="demo", provenance={}, n_boot=NB)
+    assert "fig3_validation" in r2.built  # its lock changed, so the figure is rebuilt
+    assert not [m for m in r2.missing if m.startswith("lock:")]
