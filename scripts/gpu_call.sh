@@ -62,10 +62,17 @@ if [ -n "$ck" ]; then
   cat $ck | tar -xf - -C $STORE && echo "restored $(echo "$ck" | wc -l) checkpoint part(s)" \
     || { echo "error: the checkpoint parts do not make one archive (one missing?)" | tee "$OUT/error.txt"; exit 3; }
 fi
-# the dataset run's artifact is the carried dataset file (kept out of the archive to save space)
+# the dataset run's artifact is the carried dataset file (kept out of the archive to save space), where
+# it is that run's file: a dataset built with other roles (e.g. data.yaml's) has another sha256, and
+# then the carried store must hold it (gpu_store/store.tar.gz, paper_gpu_plan.md)
+ds_sha=$(sha256sum data/dataset.npz 2>/dev/null | cut -d' ' -f1)
 for d in $STORE/runs/*/; do
   if [ -f "$d/artifacts.json" ] && grep -q '"dataset.npz"' "$d/artifacts.json" && [ ! -f "$d/artifacts/dataset.npz" ]; then
-    mkdir -p "$d/artifacts" && cp data/dataset.npz "$d/artifacts/dataset.npz"
+    if [ -n "$ds_sha" ] && grep -q "\"$ds_sha\"" "$d/artifacts.json"; then
+      mkdir -p "$d/artifacts" && cp data/dataset.npz "$d/artifacts/dataset.npz"
+    else
+      echo "warning: $d: its dataset.npz is not data/dataset.npz (another sha256) and was not carried" | tee -a "$OUT/wall.txt"
+    fi
   fi
 done
 run_bench() {

@@ -13,6 +13,11 @@
 #   - gpu_store/store.tar.gz is rebuilt from the local store (without checkpoints and policies): what
 #     the next call carries.
 # All of gpu_policies/, gpu_calls/, gpu_ckpt/ and gpu_store/ are git-ignored.
+# KEEP=FILE also writes FILE (e.g. reports/paper_gpu/store.tar.gz, committed): the local store without
+# checkpoints, policies and the dataset run's dataset.npz (which `sdo-run SPEC --only data` rebuilds
+# bit-identically on the CPU), so a new checkout holding only what landed continues the same study.
+# A call made without CKPT=1 brings its small files back loose (gpu.txt, stages.log, wall.txt): they
+# go to gpu_calls/CALL_NAME/ too.
 set -euo pipefail
 from=${1:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
 parent=${2:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
@@ -42,6 +47,7 @@ if [ -f "$from/policies.tar.gz" ]; then
   tar -xzf "$from/policies.tar.gz" -C "$parent"
 fi
 [ -f "$from/logs.tar.gz" ] && tar -xzf "$from/logs.tar.gz" -C "gpu_calls/$name"
+for f in "$from"/*.txt "$from"/*.log "$from"/*.json; do if [ -f "$f" ]; then cp "$f" "gpu_calls/$name/"; fi; done
 if [ -n "$parts" ]; then
   tmp=$(mktemp -d)
   # shellcheck disable=SC2086
@@ -49,5 +55,10 @@ if [ -n "$parts" ]; then
 fi
 (cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
+if [ -n "${KEEP:-}" ]; then
+  keep=$(realpath -m "$KEEP")
+  (cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='dataset.npz' \
+    -czf "$keep.tmp" runs) && mv "$keep.tmp" "$keep" && echo "kept: $KEEP ($(du -h "$keep" | cut -f1))"
+fi
 echo "taken in: $name ($(ls "$parent/runs" | wc -l) runs in $parent/runs; $(ls gpu_ckpt/ckpt.part.* 2>/dev/null | wc -l) checkpoint part(s);" \
   "gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1))"

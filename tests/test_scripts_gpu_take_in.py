@@ -87,3 +87,29 @@ def test_refuses_a_torn_archive(tmp_path):
     work.mkdir()
     r = _run(work, str(src), str(tmp_path / "local"))
     assert r.returncode == 2 and "store.tar.gz" in r.stderr
+
+
+def test_a_call_without_checkpoints_and_the_kept_store(tmp_path):
+    # a call made without CKPT=1: store, policies and loose log files, no parts
+    src = tmp_path / "call"
+    src.mkdir()
+    _tgz(src / "store.tar.gz", {"runs/abc/status.json": b'{"status": "done"}'})
+    _tgz(src / "policies.tar.gz", {"runs/abc/artifacts/policy.msgpack": b"p" * 64})
+    (src / "gpu.txt").write_text("NVIDIA H200, 143771 MiB\n")
+    (src / "wall.txt").write_text("stage validation_live wall: 301 s (limit 545 s)\n")
+    local = tmp_path / "local"
+    (local / "runs" / "data1" / "artifacts").mkdir(parents=True)
+    (local / "runs" / "data1" / "artifacts" / "dataset.npz").write_bytes(b"d" * 64)
+    (local / "runs" / "data1" / "status.json").write_text('{"status": "done"}')
+    work = tmp_path / "repo"
+    (work / "reports").mkdir(parents=True)
+    r = _run(work, str(src), str(local), "c7", env={"KEEP": "reports/store.tar.gz"})
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (work / "gpu_calls" / "c7").iterdir()) == ["gpu.txt", "wall.txt"]
+    assert not list((work / "gpu_ckpt").iterdir())
+    with tarfile.open(work / "gpu_store" / "store.tar.gz") as t:  # what the next call carries: the dataset too
+        assert {"runs/abc/status.json", "runs/data1/artifacts/dataset.npz"} <= set(t.getnames())
+    with tarfile.open(work / "reports" / "store.tar.gz") as t:  # what is committed: no dataset, no policy
+        names = set(t.getnames())
+    assert {"runs/abc/status.json", "runs/data1/status.json"} <= names
+    assert not [n for n in names if n.endswith(("dataset.npz", "policy.msgpack"))]
