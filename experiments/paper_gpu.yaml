@@ -28,7 +28,7 @@
 #              agreement ~1e-12 (benchmarks/agreement_probe.py), so the sdo arm's bonus is ~1e-11 a
 #              step and this design would compare the baseline with itself. Whether the lock is
 #              amended first is the decision in paper_gpu_plan.md; this text will say which.
-#   amendment  2026-12-20 13:10 UTC, before any powered run: the lock is validation_live's (section
+#   amendment  2026-12-20 12:56 UTC, before any powered run: the lock is validation_live's (section
 #              4.3's rule over tau_distance {0.5, 4, 16, 64}, beta 0.05, lambda_ref 2, tau_energy 1),
 #              not Eq. 23's; design, n, endpoint and tests are unchanged. If the rule picks 0.5, the
 #              study runs at Eq. 23 as first written. Why: no steering decision had come, and option 2
