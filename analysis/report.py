@@ -488,13 +488,11 @@ def _fig3_validation(tables: StudyTables, runs: pd.DataFrame, missing: list[str]
     if len(stage_locks) > 1:
         caption = ("Repeated multi-seed validation candidates of each sweep (points: seeds; bars: mean ± sd); "
                    "the diamond marks each sweep's own locked configuration.")
-    if stage_locks:  # the figure's inputs include the per-stage locks only where there are any
-        return [_figure_artifact(
-            "fig3_validation", "Fig. 3 — validation candidates", caption,
-            (val_in, lock, stage_locks), lambda: F.fig_validation_candidates(val_in, lock, stage_locks=stage_locks))]
+    # the per-stage locks enter the figure's inputs only where there are any (older reports stay fresh)
+    inputs = (val_in, lock, stage_locks) if stage_locks else (val_in, lock)
     return [_figure_artifact(
-        "fig3_validation", "Fig. 3 — validation candidates", caption,
-        (val_in, lock), lambda: F.fig_validation_candidates(val_in, lock))]
+        "fig3_validation", "Fig. 3 — validation candidates", caption, inputs,
+        lambda: F.fig_validation_candidates(val_in, lock, stage_locks=stage_locks or None))]
 
 
 def _stage_locks(tables: StudyTables, stages: set[str]) -> dict[str, dict]:
