@@ -5,7 +5,7 @@
 #   formal      the paper's protocol: seeds 0-4 x {baseline, sdo}, 300M env-steps a run (732 updates of
 #               Table 4's 2048 envs x 200 steps), the paper's locked values (Eq. 23), all ten runs in
 #               one vmapped program, so both arms of every seed share one machine
-#   validation_live  ours: tau_distance {0.5, 4, 16, 64} at Eq. 23's other values, 3 seeds x 20.48M,
+#   validation_live  ours: tau_distance {4, 16, 64} at Eq. 23's other values, 3 seeds x 20.48M,
 #               one program; its lock is the powered study's, the diagnostic's and formal_live's
 #   powered     ours, pre-registered here before it runs (below)
 #   diagnostic  baseline / ungated / sdo x seeds 0-2 at the powered study's budget, one program
@@ -29,10 +29,11 @@
 #              step and this design would compare the baseline with itself. Whether the lock is
 #              amended first is the decision in paper_gpu_plan.md; this text will say which.
 #   amendment  2026-12-20 12:56 UTC, before any powered run: the lock is validation_live's (section
-#              4.3's rule over tau_distance {0.5, 4, 16, 64}, beta 0.05, lambda_ref 2, tau_energy 1),
-#              not Eq. 23's; design, n, endpoint and tests are unchanged. If the rule picks 0.5, the
-#              study runs at Eq. 23 as first written. Why: no steering decision had come, and option 2
-#              of paper_gpu_plan.md is the one that can answer the question (the plan's decision log).
+#              4.3's rule over tau_distance {4, 16, 64}, beta 0.05, lambda_ref 2, tau_energy 1),
+#              not Eq. 23's; design, n, endpoint and tests are unchanged. Why: no steering decision
+#              had come, and option 2 of paper_gpu_plan.md is the one that can answer the question
+#              (the plan's decision log). Revised 14:45 UTC, still before any run of the study that
+#              day: tau 0.5 left out of the sweep (the stage's comment says why).
 study: sdo-paper-gpu
 stages:
   - kind: validation
@@ -55,18 +56,19 @@ stages:
 
   # ours (2026-12-20): a tau_distance sweep where the bonus can act (benchmarks/agreement_probe.py:
   # PPO's sampled states earn mean agreement 4e-12 / 6e-4 / 0.065 at tau_distance 0.5 / 4 / 16), the
-  # paper's other values fixed; tau 0.5 (Eq. 23) stays in as the cell whose bonus is ~0. Locked by
-  # section 4.3's rule (best mean three-seed eval return, beta_eval = 0); the powered study and the
-  # diagnostic read this lock
+  # paper's other values fixed. Locked by section 4.3's rule (best mean three-seed eval return,
+  # beta_eval = 0); the powered study, the diagnostic and formal_live read this lock. tau 0.5 is not
+  # a cell: its bonus is ~0, so three seeds could pick it by noise alone and spend the powered study
+  # on a known null; bonus against no bonus is the powered study's own question
   - kind: validation
     name: validation_live
     inputs: {data: gpu_prior.yaml#data, calibration: gpu_prior.yaml#calibration_right}
     ppo: {total_timesteps: 20480000, checkpoint_every: 10}
     env: {backend: warp}
-    grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [0.5, 4.0, 16.0, 64.0]}
+    grid: {beta: [0.05], lambda_ref: [2.0], tau_energy: [1.0], tau_distance: [4.0, 16.0, 64.0]}
     seeds: [0, 1, 2]
     lock_file: store:locks/paper-gpu-live.json
-    resources: {num_gpus: 1, group_size: 12}
+    resources: {num_gpus: 1, group_size: 9}
 
   - kind: formal
     name: powered
