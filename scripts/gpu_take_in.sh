@@ -14,7 +14,7 @@
 #     the next call carries.
 # All of gpu_policies/, gpu_calls/, gpu_ckpt/ and gpu_store/ are git-ignored.
 # KEEP=FILE also writes FILE (e.g. reports/paper_gpu/store.tar.gz, committed): the local store without
-# checkpoints, policies and the dataset run's dataset.npz (which `sdo-run SPEC --only data` rebuilds
+# checkpoints, policies, quarantined runs (runs/.quarantine: the store's set-aside copies) and the dataset run's dataset.npz (which `sdo-run SPEC --only data` rebuilds
 # bit-identically on the CPU), so a new checkout holding only what landed continues the same study.
 # A call made without CKPT=1 brings its small files back loose (gpu.txt, stages.log, wall.txt): they
 # go to gpu_calls/CALL_NAME/ too.
@@ -53,12 +53,12 @@ if [ -n "$parts" ]; then
   # shellcheck disable=SC2086
   cp $parts "$tmp/" && rm -f gpu_ckpt/ckpt.part.* && mv "$tmp"/ckpt.part.* gpu_ckpt/ && rmdir "$tmp"
 fi
-(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
+(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='.quarantine' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
 if [ -n "${KEEP:-}" ]; then
   keep=$(realpath -m "$KEEP")
   (cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='dataset.npz' \
-    -czf "$keep.tmp" runs) && mv "$keep.tmp" "$keep" && echo "kept: $KEEP ($(du -h "$keep" | cut -f1))"
+    --exclude='.quarantine' -czf "$keep.tmp" runs) && mv "$keep.tmp" "$keep" && echo "kept: $KEEP ($(du -h "$keep" | cut -f1))"
 fi
 echo "taken in: $name ($(ls "$parent/runs" | wc -l) runs in $parent/runs; $(ls gpu_ckpt/ckpt.part.* 2>/dev/null | wc -l) checkpoint part(s);" \
   "gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1))"

@@ -101,6 +101,8 @@ def test_a_call_without_checkpoints_and_the_kept_store(tmp_path):
     (local / "runs" / "data1" / "artifacts").mkdir(parents=True)
     (local / "runs" / "data1" / "artifacts" / "dataset.npz").write_bytes(b"d" * 64)
     (local / "runs" / "data1" / "status.json").write_text('{"status": "done"}')
+    (local / "runs" / ".quarantine" / "data1.20261220T142119").mkdir(parents=True)  # a set-aside copy
+    (local / "runs" / ".quarantine" / "data1.20261220T142119" / "status.json").write_text('{"status": "done"}')
     work = tmp_path / "repo"
     (work / "reports").mkdir(parents=True)
     r = _run(work, str(src), str(local), "c7", env={"KEEP": "reports/store.tar.gz"})
@@ -108,8 +110,10 @@ def test_a_call_without_checkpoints_and_the_kept_store(tmp_path):
     assert sorted(p.name for p in (work / "gpu_calls" / "c7").iterdir()) == ["gpu.txt", "wall.txt"]
     assert not list((work / "gpu_ckpt").iterdir())
     with tarfile.open(work / "gpu_store" / "store.tar.gz") as t:  # what the next call carries: the dataset too
-        assert {"runs/abc/status.json", "runs/data1/artifacts/dataset.npz"} <= set(t.getnames())
+        carried = set(t.getnames())
+    assert {"runs/abc/status.json", "runs/data1/artifacts/dataset.npz"} <= carried
+    assert not [n for n in carried if ".quarantine" in n]
     with tarfile.open(work / "reports" / "store.tar.gz") as t:  # what is committed: no dataset, no policy
         names = set(t.getnames())
     assert {"runs/abc/status.json", "runs/data1/status.json"} <= names
-    assert not [n for n in names if n.endswith(("dataset.npz", "policy.msgpack"))]
+    assert not [n for n in names if n.endswith(("dataset.npz", "policy.msgpack")) or ".quarantine" in n]
