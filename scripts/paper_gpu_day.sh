@@ -4,7 +4,8 @@
 #   bash scripts/paper_gpu_day.sh [STORE_PARENT]      (default /tmp/paper)
 # 1. the committed study store (reports/paper_gpu/store.tar.gz) unpacked into STORE_PARENT/runs
 #    (refused if STORE_PARENT/runs already holds runs: take those in or move them first);
-# 2. the dataset run rebuilt on the CPU (deterministic; its sha256 is checked against the store's);
+# 2. the dataset run rebuilt on the CPU by the study's pinned sdo/ (deterministic; its sha256 is checked
+#    against the store's);
 # 3. gpu_store/store.tar.gz (what the study's calls carry: the store with the dataset);
 # 4. gpu_code/ (the study's pinned sdo/, scripts/study_code.sh), the wheels (.whl) and warp-lang
 #    staged in 30 MiB chunks (.stage0 .stage1 .stage2), unless they are there already.
@@ -23,25 +24,32 @@ fi
 command -v sdo-run >/dev/null || { echo "error: sdo-run not found (activate .venv: . .venv/bin/activate)" >&2; exit 2; }
 mkdir -p "$parent"
 tar -xzf "$STORE" -C "$parent"
-sdo-run "$SPEC" --only data --store "$parent/runs" --executor inprocess --no-mlflow --no-report > /dev/null
+ls gpu_code/sdo-"$COMMIT"*.tar.gz >/dev/null 2>&1 || bash scripts/study_code.sh "$COMMIT"
+code=$(ls gpu_code/sdo-"$COMMIT"*.tar.gz | head -1)
+# the dataset run is rebuilt by the study's pinned sdo/ (its code version is the one the run keys carry,
+# whatever this checkout's sdo/ has become since)
+pinned=$(mktemp -d)
+trap 'rm -rf "$pinned"' EXIT
+tar -xzf "$code" -C "$pinned"
+PYTHONPATH="$pinned" python3 -P -c "import sys; from sdo.orchestrate.cli import run_main; sys.exit(run_main())" \
+  "$SPEC" --only data --store "$parent/runs" --executor inprocess --no-mlflow --no-report > /dev/null
 # the rebuilt dataset must be the file the store's data run recorded
 for d in "$parent"/runs/*/; do
   if [ -f "$d/artifacts.json" ] && grep -q '"dataset.npz"' "$d/artifacts.json"; then
     want=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['dataset.npz']['sha256'])" "$d/artifacts.json")
+    [ -f "$d/artifacts/dataset.npz" ] || { echo "error: $d: dataset.npz was not rebuilt (is $code the code the store's runs carry?)" >&2; exit 2; }
     have=$(sha256sum "$d/artifacts/dataset.npz" | cut -d' ' -f1)
     [ "$want" = "$have" ] || { echo "error: $d: the rebuilt dataset.npz ($have) is not the store's ($want)" >&2; exit 2; }
   fi
 done
 mkdir -p gpu_store
-(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
+(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='.quarantine' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
-ls gpu_code/sdo-"$COMMIT"*.tar.gz >/dev/null 2>&1 || bash scripts/study_code.sh "$COMMIT"
 ls .whl/mujoco_mjx-*.whl >/dev/null 2>&1 || ../shared/device/wheels.sh > /dev/null
 if [ "$(ls .stage0/part.* .stage1/part.* .stage2/part.* 2>/dev/null | wc -l)" -ne 3 ] \
    || [ "$(stat -c %s .stage0/part.* 2>/dev/null)" != "31457280" ]; then
   CHUNK_MB=30 ../shared/device/stage.sh warp > /dev/null
 fi
-code=$(ls gpu_code/sdo-"$COMMIT"*.tar.gz | head -1)
 echo "ready: $(ls "$parent/runs" | wc -l) runs in $parent/runs; gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1); $code"
 cat <<TXT
 device calls, back to back on one warm machine:

@@ -1,4 +1,5 @@
 """Predictor: windows, shapes, determinism, overfitting a tiny corpus, bit-exact checkpoint resume."""
+import flax
 import numpy as np
 import pytest
 
@@ -180,13 +181,19 @@ def test_resume_is_bit_identical(data, trained):
 
     args = (data["H"][data["tr"]], data["Y"][data["tr"]], data["H"][data["ho"]], data["Y"][data["ho"]], TINY, TRAIN)
     res_logs = []
+    import time
+    t_all = time.perf_counter()
     p, i = train_predictor(*args, seed=0, checkpoint=ck, should_stop=should_stop, log=lambda s, d: res_logs.append((s, d)))
     n_interrupts = 0
     while i["interrupted"]:
         n_interrupts += 1
+        before = float(flax.serialization.msgpack_restore(ck.latest()[1])["wall_s"])  # the attempts so far
         p, i = train_predictor(*args, seed=0, checkpoint=ck, should_stop=should_stop,
                                log=lambda s, d: res_logs.append((s, d)))
+    t_all = time.perf_counter() - t_all
     assert n_interrupts == 2 and i["resumed_from"] is not None
+    # the resumed run's wall time counts every attempt's training, not only the last one's
+    assert 0 < before < i["wall_s"] <= t_all
     import jax
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(p)):
         assert np.array_equal(np.asarray(a), np.asarray(b))

@@ -337,6 +337,7 @@ def train_predictor(
         "best_1": p0["coarse"], "best_2": p0["refine"], "best_loss": np.float64(np.inf), "bad": 0, "stopped_early_1": False,
         "stopped_early_2": False, "steps_1": 0, "steps_2": 0,
         "best_loss_1": np.float64(np.inf), "best_loss_2": np.float64(np.inf),
+        "wall_s": np.float64(0.0),  # training seconds of the attempts before this one (checkpointed)
     }
     resumed_from = None
     if checkpoint is not None:
@@ -345,7 +346,9 @@ def train_predictor(
             resumed_from, blob = got
             if not isinstance(blob, (bytes, bytearray)):
                 raise ValueError("train_predictor: checkpoint.latest() must return (step, bytes)")
-            state = flax.serialization.from_bytes(state, bytes(blob))
+            raw = flax.serialization.msgpack_restore(bytes(blob))
+            raw.setdefault("wall_s", np.float64(0.0))  # checkpoints written before it was kept
+            state = flax.serialization.from_state_dict(state, raw)
             state["stage"], state["step"], state["bad"] = int(state["stage"]), int(state["step"]), int(state["bad"])
 
     def gstep():
@@ -353,7 +356,11 @@ def train_predictor(
 
     def save():
         if checkpoint is not None:
-            checkpoint.save(gstep(), flax.serialization.to_bytes(state))
+            checkpoint.save(gstep(), flax.serialization.to_bytes({**state, "wall_s": np.float64(wall())}))
+
+    def wall():
+        """Training seconds so far, over this attempt and those before it (a resumed run's total)."""
+        return float(state["wall_s"]) + time.perf_counter() - t0
 
     def evaluate(stage):
         """Held-out/train losses of the current parameters: (metrics dict, held-out loss or None)."""
@@ -427,7 +434,7 @@ def train_predictor(
             "n_train": int(len(H_train)), "n_refine_train": int(len(H_refine)), "n_heldout": int(len(H_val)) if has_val else 0,
             "coarse_steps_run": int(state["steps_1"]), "refine_steps_run": int(state["steps_2"]),
             "coarse_stopped_early": bool(state["stopped_early_1"]), "refine_stopped_early": bool(state["stopped_early_2"]),
-            "wall_s": time.perf_counter() - t0}
+            "wall_s": wall()}
     if base_choice:
         info["residual_base_choice"] = base_choice
     if has_val:
