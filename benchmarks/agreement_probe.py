@@ -174,10 +174,11 @@ def main(argv=None) -> dict:
     def zero(s):
         return jnp.zeros(env.action_size)
 
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from pd_feasibility import pd_action  # noqa: PLC0415  (the one PD tracker of both benchmarks)
+
     def pd(s):
-        q, qd = s.data.qpos, s.data.qvel
-        t1 = jnp.minimum(s.info["t"] + 1, p.ref_len[s.info["traj"]] - 1)
-        return jnp.clip(kp * (p.ref_qpos[s.info["traj"], t1][7:] - q[7:]) - kd * qd[6:], -1.0, 1.0)
+        return pd_action(p, s, kp, kd)
 
     t0 = time.perf_counter()
     noise = a.action_std

@@ -27,6 +27,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
+def pd_action(p, state, kp, kd):
+    """The PD tracker's action for one env ``state`` of an env with params ``p``:
+    ``clip(kp * (q_ref[t+1] - q) - kd * qd, -1, 1)`` on the hinges (also used by agreement_probe.py)."""
+    import jax.numpy as jnp
+
+    q, qd = state.data.qpos, state.data.qvel
+    t1 = jnp.minimum(state.info["t"] + 1, p.ref_len[state.info["traj"]] - 1)
+    return jnp.clip(kp * (p.ref_qpos[state.info["traj"], t1][7:] - q[7:]) - kd * qd[6:], -1.0, 1.0)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dataset", required=True, help="an exported MotionDataset file (sdo-data export)")
@@ -65,10 +75,7 @@ def main(argv=None) -> dict:
     gains = [tuple(float(x) for x in g.split(":")) for g in args.gains.split(",")]
 
     def policy(state, kp, kd):
-        q, qd = state.data.qpos, state.data.qvel
-        t1 = jnp.minimum(state.info["t"] + 1, p.ref_len[state.info["traj"]] - 1)
-        q_ref = p.ref_qpos[state.info["traj"], t1]
-        return jnp.clip(kp * (q_ref[7:] - q[7:]) - kd * qd[6:], -1.0, 1.0)
+        return pd_action(p, state, kp, kd)
 
     @jax.jit
     def rollout(keys, kp, kd):
