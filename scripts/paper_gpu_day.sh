@@ -9,7 +9,8 @@
 # 3. gpu_store/store.tar.gz (what the study's calls carry: the store with the dataset);
 # 4. gpu_code/ (the study's pinned sdo/, scripts/study_code.sh), the wheels (.whl) and warp-lang
 #    staged in 30 MiB chunks (.stage0 .stage1 .stage2), unless they are there already.
-# It prints the day's device calls at the end.
+# It prints the day's device calls at the end. PREP_DEVICE=0 leaves out the wheels and warp (step 4's
+# last two parts).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 parent=${1:-/tmp/paper}
@@ -32,7 +33,8 @@ pinned=$(mktemp -d)
 trap 'rm -rf "$pinned"' EXIT
 tar -xzf "$code" -C "$pinned"
 PYTHONPATH="$pinned" python3 -P -c "import sys; from sdo.orchestrate.cli import run_main; sys.exit(run_main())" \
-  "$SPEC" --only data --store "$parent/runs" --executor inprocess --no-mlflow --no-report > /dev/null
+  "$SPEC" --only data --store "$parent/runs" --executor inprocess --no-mlflow --no-report > "$pinned/data.log" 2>&1 \
+  || { grep -m1 -E "^(failed|error)" "$pinned/data.log" >&2; echo "error: the dataset run failed (sdo-run $SPEC --only data)" >&2; exit 2; }
 # the rebuilt dataset must be the file the store's data run recorded
 for d in "$parent"/runs/*/; do
   if [ -f "$d/artifacts.json" ] && grep -q '"dataset.npz"' "$d/artifacts.json"; then
@@ -45,10 +47,12 @@ done
 mkdir -p gpu_store
 (cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='.quarantine' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
-ls .whl/mujoco_mjx-*.whl >/dev/null 2>&1 || ../shared/device/wheels.sh > /dev/null
-if [ "$(ls .stage0/part.* .stage1/part.* .stage2/part.* 2>/dev/null | wc -l)" -ne 3 ] \
-   || [ "$(stat -c %s .stage0/part.* 2>/dev/null)" != "31457280" ]; then
-  CHUNK_MB=30 ../shared/device/stage.sh warp > /dev/null
+if [ "${PREP_DEVICE:-1}" = 1 ]; then  # PREP_DEVICE=0: steps 1-3 only (the tests)
+  ls .whl/mujoco_mjx-*.whl >/dev/null 2>&1 || ../shared/device/wheels.sh > /dev/null
+  if [ "$(ls .stage0/part.* .stage1/part.* .stage2/part.* 2>/dev/null | wc -l)" -ne 3 ] \
+     || [ "$(stat -c %s .stage0/part.* 2>/dev/null)" != "31457280" ]; then
+    CHUNK_MB=30 ../shared/device/stage.sh warp > /dev/null
+  fi
 fi
 echo "ready: $(ls "$parent/runs" | wc -l) runs in $parent/runs; gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1); $code"
 cat <<TXT
