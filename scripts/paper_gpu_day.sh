@@ -7,7 +7,8 @@
 # 2. the dataset run rebuilt on the CPU by the study's pinned sdo/ (deterministic; its sha256 is checked
 #    against the store's);
 # 3. gpu_store/store.tar.gz (what the study's calls carry: the store with the dataset);
-# 4. gpu_code/ (the study's pinned sdo/, scripts/study_code.sh), the wheels (.whl) and warp-lang
+# 4. gpu_code/ (the study's pinned sdo/: reports/paper_gpu/sdo-<commit>.tar.gz, committed, made by
+#    scripts/study_code.sh), the wheels (.whl) and warp-lang
 #    staged in 30 MiB chunks (.stage0 .stage1 .stage2), unless they are there already.
 # It prints the day's device calls at the end. PREP_DEVICE=0 leaves out the wheels and warp (step 4's
 # last two parts).
@@ -25,7 +26,15 @@ fi
 command -v sdo-run >/dev/null || { echo "error: sdo-run not found (activate .venv: . .venv/bin/activate)" >&2; exit 2; }
 mkdir -p "$parent"
 tar -xzf "$STORE" -C "$parent"
-ls gpu_code/sdo-"$COMMIT"*.tar.gz >/dev/null 2>&1 || bash scripts/study_code.sh "$COMMIT"
+# the pinned code: gpu_code/ if made already, else the committed copy (a clone without the history
+# has no COMMIT to archive), else scripts/study_code.sh
+if ! ls gpu_code/sdo-"$COMMIT"*.tar.gz >/dev/null 2>&1; then
+  if ls reports/paper_gpu/sdo-"$COMMIT"*.tar.gz >/dev/null 2>&1; then
+    mkdir -p gpu_code && cp reports/paper_gpu/sdo-"$COMMIT"*.tar.gz gpu_code/
+  else
+    bash scripts/study_code.sh "$COMMIT"
+  fi
+fi
 code=$(ls gpu_code/sdo-"$COMMIT"*.tar.gz | head -1)
 # the dataset run is rebuilt by the study's pinned sdo/ (its code version is the one the run keys carry,
 # whatever this checkout's sdo/ has become since)

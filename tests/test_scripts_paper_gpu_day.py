@@ -3,6 +3,7 @@ code, is the store the GPU calls carry (the dataset run bit-identical, under the
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import subprocess
@@ -13,19 +14,20 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-COMMIT = "d3be9ec"  # the study's pinned code (experiments/paper_gpu_plan.md)
-pytestmark = pytest.mark.skipif(shutil.which("bash") is None or shutil.which("git") is None,
-                                reason="needs bash and git")
+PINNED = ROOT / "reports" / "paper_gpu" / "sdo-d3be9ecc5cb4.tar.gz"  # the study's code (paper_gpu_plan.md)
+pytestmark = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 
 
 def _pinned_code(dest: Path, extra: dict[str, bytes] | None = None) -> None:
-    """gpu_code/sdo-<commit>....tar.gz as scripts/study_code.sh makes it (``extra``: files added to sdo/)."""
-    raw = subprocess.run(["git", "-C", str(ROOT), "archive", COMMIT, "sdo"], capture_output=True, check=True).stdout
+    """gpu_code/: the committed pinned code, or a copy with ``extra`` files added to its sdo/."""
     dest.mkdir(parents=True, exist_ok=True)
-    with tarfile.open(fileobj=io.BytesIO(raw)) as src, tarfile.open(dest / f"sdo-{COMMIT}ccccc.tar.gz", "w:gz") as out:
+    if not extra:
+        shutil.copy(PINNED, dest / PINNED.name)
+        return
+    with tarfile.open(PINNED) as src, tarfile.open(dest / PINNED.name, "w:gz") as out:
         for m in src.getmembers():
             out.addfile(m, src.extractfile(m) if m.isfile() else None)
-        for name, data in (extra or {}).items():
+        for name, data in extra.items():
             info = tarfile.TarInfo(name)
             info.size = len(data)
             out.addfile(info, io.BytesIO(data))
@@ -49,14 +51,19 @@ def _run(repo: Path, parent: Path):
                           capture_output=True, text=True, timeout=600)
 
 
-@pytest.fixture(scope="module")
-def has_commit():
-    r = subprocess.run(["git", "-C", str(ROOT), "cat-file", "-e", f"{COMMIT}^{{commit}}"], capture_output=True)
-    if r.returncode != 0:
-        pytest.fail(f"commit {COMMIT} (the study's pinned code) is not in this clone's history")
+def test_the_pinned_code_is_the_code_of_the_committed_runs(tmp_path):
+    with tarfile.open(PINNED) as t:
+        t.extractall(tmp_path, filter="data")
+    got = subprocess.run([sys.executable, "-P", "-c", "from sdo.orchestrate.plan import code_version; print(code_version())"],
+                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(tmp_path)}, capture_output=True, text=True)
+    assert got.returncode == 0, got.stderr
+    with tarfile.open(ROOT / "reports" / "paper_gpu" / "store.tar.gz") as t:
+        cvs = {json.load(t.extractfile(m)).get("code_version") for m in t.getmembers()
+               if m.name.count("/") == 2 and m.name.endswith("/config.json")}
+    assert cvs == {got.stdout.strip()}, (cvs, got.stdout)
 
 
-def test_the_committed_store_rebuilds_under_its_keys(tmp_path, has_commit):
+def test_the_committed_store_rebuilds_under_its_keys(tmp_path):
     repo = _checkout(tmp_path)
     _pinned_code(repo / "gpu_code")
     parent = tmp_path / "paper"
@@ -75,7 +82,7 @@ def test_the_committed_store_rebuilds_under_its_keys(tmp_path, has_commit):
     assert again.returncode == 2 and "already holds runs" in again.stderr
 
 
-def test_other_code_is_refused(tmp_path, has_commit):
+def test_other_code_is_refused(tmp_path):
     # code other than the pinned commit's (one more sdo/ file) has another code version: its data run
     # has another key, so the committed data run is not rebuilt and the script stops
     repo = _checkout(tmp_path)
@@ -85,7 +92,7 @@ def test_other_code_is_refused(tmp_path, has_commit):
     assert not (repo / "gpu_store" / "store.tar.gz").exists()
 
 
-def test_a_failed_dataset_run_says_why(tmp_path, has_commit):
+def test_a_failed_dataset_run_says_why(tmp_path):
     repo = _checkout(tmp_path)
     (repo / "data" / "dataset.npz").unlink()  # the data stage's from_file is missing
     _pinned_code(repo / "gpu_code")
