@@ -201,6 +201,30 @@ def test_resume_is_bit_identical(data, trained):
     assert res_logs[-1] == logs[-1]
 
 
+def test_resume_from_a_checkpoint_without_wall_s(data, trained):
+    # checkpoints written before the training seconds were kept in them still resume, bit-identically
+    params, _, _ = trained
+    ck = MemCkpt()
+    calls = {"n": 0}
+
+    def should_stop():
+        calls["n"] += 1
+        return calls["n"] == 70
+
+    args = (data["H"][data["tr"]], data["Y"][data["tr"]], data["H"][data["ho"]], data["Y"][data["ho"]], TINY, TRAIN)
+    _, i = train_predictor(*args, seed=0, checkpoint=ck, should_stop=should_stop)
+    assert i["interrupted"]
+    step, blob = ck.latest()
+    old = flax.serialization.msgpack_restore(blob)
+    del old["wall_s"]
+    ck.save(step, flax.serialization.msgpack_serialize(old))
+    p, i = train_predictor(*args, seed=0, checkpoint=ck, should_stop=should_stop)
+    assert not i["interrupted"] and i["resumed_from"] == step and i["wall_s"] > 0
+    import jax
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(p)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_bundle_roundtrip_and_refuses_corruption(data, trained):
     params, _, _ = trained
     b = PredictorBundle(TINY, NQ + NV, data["mean"], data["std"], params)
