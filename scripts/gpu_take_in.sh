@@ -14,8 +14,9 @@
 #     the next call carries.
 # All of gpu_policies/, gpu_calls/, gpu_ckpt/ and gpu_store/ are git-ignored.
 # KEEP=FILE also writes FILE (e.g. reports/paper_gpu/store.tar.gz, committed): the local store without
-# checkpoints, policies, quarantined runs (runs/.quarantine: the store's set-aside copies) and the dataset run's dataset.npz (which `sdo-run SPEC --only data` rebuilds
-# bit-identically on the CPU), so a new checkout holding only what landed continues the same study.
+# checkpoints, policies, set-aside runs (runs/.quarantine, left out of gpu_store/ too) and the dataset
+# run's dataset.npz (which `sdo-run SPEC --only data` rebuilds bit-identically on the CPU), so a new
+# checkout holding only what landed continues the same study.
 # A call made without CKPT=1 brings its small files back loose (gpu.txt, stages.log, wall.txt): they
 # go to gpu_calls/CALL_NAME/ too.
 set -euo pipefail
