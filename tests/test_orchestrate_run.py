@@ -222,7 +222,8 @@ def test_failed_runs_reported_and_study_continues(tmp_path):
     r = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--no-mlflow", "--set", "sweep.grid.beta=[0.0,1.0]",
                 "--set", "sweep.refine.rounds=0")
     assert r.returncode == 1, r.stdout + r.stderr
-    assert "failed: sweep" in r.stdout and "NaN in physics state at update 1 (beta=1)" in r.stdout
+    assert "failed: sweep" in r.stderr and "NaN in physics state at update 1 (beta=1)" in r.stderr
+    assert "failed: sweep" not in r.stdout  # stdout keeps the table; why a run failed goes to stderr
     lock = json.loads((d / "locks" / "sweep.json").read_text())
     assert lock["locked"]["beta"] == 0.0  # the only eligible cell
     assert [c["eligible"] for c in lock["candidates"]] == [True, False]

@@ -544,6 +544,7 @@ def test_corrupt_run_with_mlflow_then_sync(tmp_path, calib_ref):
     cfg.write_text(cfg.read_text()[:-20])
     r = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", "--only", "calibration")
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stdout + r.stderr
-    assert "MLflow sync failed" not in r.stdout and "not fully synced" not in r.stdout, r.stdout
+    out = r.stdout + r.stderr
+    assert "MLflow sync failed" not in out and "not fully synced" not in out, out
     s = sdo_run(d, "sync", "pipeline.yaml")
     assert s.returncode == 0 and "synced 3 runs" in s.stdout, s.stdout + s.stderr

@@ -237,7 +237,10 @@ def make_reporter(stream: TextIO = sys.stdout):
     return RichReporter(stream) if stream.isatty() else PlainReporter(stream)
 
 
-def print_summary(plan, stream: TextIO = sys.stdout) -> None:
+def print_summary(plan, stream: TextIO = sys.stdout, err: TextIO | None = None) -> None:
+    """The stage table on `stream`, then one `failed: ...` line per failed run on `err` (stderr for the
+    CLI, so that a script sending stdout elsewhere still shows why a run failed)."""
+    err = stream if err is None else err
     rows = []
     for sp in plan.stages.values():
         c: dict[str, int] = {}
@@ -264,4 +267,4 @@ def print_summary(plan, stream: TextIO = sys.stdout) -> None:
     for r in plan.runs:
         if r.status == "failed":
             reason = plan.store.run(r.key).status().get("reason", "")
-            stream.write(f"failed: {r.stage} {r.key} ({r.condition or '-'} seed {r.seed}): {reason}\n")
+            err.write(f"failed: {r.stage} {r.key} ({r.condition or '-'} seed {r.seed}): {reason}\n")

@@ -271,9 +271,10 @@ def _run_locked(study, st, spec_path, overrides, plan, modules, store_lock, *, e
             tracker.sync_plan(plan)
         except Exception as e:  # noqa: BLE001
             sync_error.append(f"{type(e).__name__}: {e}")
-    print_summary(plan, stream)
+    err = sys.stderr if stream is sys.stdout else stream  # the CLI: what went wrong goes to stderr
+    print_summary(plan, stream, err)
     if sync_error:
-        stream.write(f"MLflow was not fully synced ({sync_error[0]}): run `sdo-run sync {spec_path}`\n")
+        err.write(f"MLflow was not fully synced ({sync_error[0]}): run `sdo-run sync {spec_path}`\n")
     failed = [r.key for r in plan.runs if r.status in ("failed", "blocked") and r.key]
     stuck = [sp.name for sp in plan.stages.values() if sp.status not in ("done", "frozen")]
     interrupted = stop.is_set()
