@@ -241,8 +241,9 @@ def _band(ax, bands: dict[str, pd.DataFrame], *, sd: bool = True) -> None:
 
 # ------------------------------------------------------------------------------------------ Fig. 5
 def fig_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None = None, *,
-                   conditions: Sequence[str] = CONDITIONS) -> Figure:
-    """Fig. 5: the short diagnostic — (a) training return curves, (b) common-evaluator return bars."""
+                   conditions: Sequence[str] = CONDITIONS, title: str | None = None) -> Figure:
+    """Fig. 5: the short diagnostic — (a) training return curves, (b) common-evaluator return bars;
+    ``title`` replaces the figure's own (e.g. to name the stage)."""
     _require(runs, ["condition", "eval_return"], "Fig. 5 (diagnostic runs)")
     fig, (ax_a, ax_b) = _new_figure(10.0, 4.2, ncols=2)
     present = [c for c in conditions if c in set(runs["condition"])]
@@ -280,7 +281,7 @@ def fig_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None = None, *,
     ax_b.set_ylabel("deterministic return (β_eval = 0)")
     ax_b.set_title("(b) common evaluator")
     ax_b.grid(axis="y", alpha=0.3)
-    fig.suptitle("Fig. 5  Ungated-prior diagnostic")
+    fig.suptitle(title or "Fig. 5  Ungated-prior diagnostic")
     return fig
 
 

@@ -425,7 +425,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
     artifacts += _fig4_spearman(tables, missing)
     artifacts += _table_forecast_baselines(tables, missing)
     artifacts += _table_prior_sanity(tables, missing)
-    artifacts += _fig5_diagnostic(runs, curves, missing)
+    artifacts += _fig5_diagnostic(runs, curves, missing, tables.stages)
     # the stage named formal, then every further formal-kind stage on its own (never pooled with it)
     others = [s_ for s_ in formal_stages(runs, tables.stages) if s_ != "formal"]
     formal_artifacts, paired = _formal(runs[~runs["stage"].astype(str).isin(others)], missing, n_boot=n_boot,
@@ -582,27 +582,54 @@ def _table_prior_sanity(tables: StudyTables, missing: list[str]) -> list[_Artifa
     return out
 
 
-def _fig5_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None, missing: list[str]) -> list[_Artifact]:
-    """Fig. 5: the ungated-prior diagnostic."""
-    diag = _check_stage(runs, "diagnostic", missing)
-    if diag.empty:
+def diagnostic_stages(runs: pd.DataFrame, stages: pd.DataFrame | None = None) -> list[str]:
+    """The diagnostic stages among ``runs``: of kind ``diagnostic`` (or, in a table without kinds, named
+    ``diagnostic...``), the one named ``diagnostic`` first, then in the plan's order, then by name."""
+    found = list(dict.fromkeys(_stage_rows(runs, "diagnostic")["stage"].astype(str))) if len(runs) else []
+    plan = list(dict.fromkeys(stages["stage"].astype(str))) if stages is not None and len(stages) \
+        and "stage" in stages.columns else []
+    pos = {s_: i for i, s_ in enumerate(plan)}
+    return sorted(found, key=lambda s_: (s_ != "diagnostic", pos.get(s_, len(pos)), s_))
+
+
+def _fig5_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None, missing: list[str],
+                     stages: pd.DataFrame | None = None) -> list[_Artifact]:
+    """Fig. 5, one per diagnostic stage: a study may hold several (the paper's one-seed 1M-step one
+    and a longer one of its own), whose budgets and locks differ, so they are never pooled. The stage
+    named ``diagnostic`` (or the only one) keeps the name ``fig5_diagnostic``."""
+    names = diagnostic_stages(runs, stages)
+    if not names:
+        _check_stage(runs, "diagnostic", missing)  # records "no runs recorded"
         return []
-    diag_in = canonical_order(_coerce_seed(diag[["stage", "condition", "seed", "eval_return"]]))
-    dcurves = None
-    if curves is not None:
-        dcurves = _stage_rows(curves.assign(kind=curves["stage"]), "diagnostic")
-        dcurves = dcurves[dcurves["metric"] == "train/mimic_return"].drop(columns="kind")
-        dcurves = None if dcurves.empty else canonical_order(dcurves)
-    if dcurves is None:
-        missing.append("diagnostic stage: no training-return curves; Fig. 5(a) left empty")
-    for c in CONDITIONS:
-        if c not in set(diag_in["condition"]):
-            missing.append(f"diagnostic stage: no finished {c} run")
-    return [_figure_artifact(
-        "fig5_diagnostic", "Fig. 5 — ungated-prior diagnostic",
-        "(a) training return (includes the SDO bonus) and (b) deterministic return under the common "
-        "SDO-free evaluator for baseline, ungated prior and full SDO.",
-        (diag_in, dcurves), lambda: F.fig_diagnostic(diag_in, dcurves))]
+    out: list[_Artifact] = []
+    for name in names:
+        rows = runs[runs["stage"].astype(str) == name]
+        diag = _check_rows(rows, name if name.startswith("diagnostic") else f"{name} (diagnostic)", missing)
+        if diag.empty:
+            continue
+        label = "diagnostic stage" if name == "diagnostic" else f"{name} stage"
+        diag_in = canonical_order(_coerce_seed(diag[["stage", "condition", "seed", "eval_return"]]))
+        dcurves = None
+        if curves is not None:
+            dcurves = curves[curves["stage"].astype(str) == name]
+            dcurves = dcurves[dcurves["metric"] == "train/mimic_return"]
+            dcurves = None if dcurves.empty else canonical_order(dcurves)
+        if dcurves is None:
+            missing.append(f"{label}: no training-return curves; Fig. 5(a) left empty")
+        for c in CONDITIONS:
+            if c not in set(diag_in["condition"]):
+                missing.append(f"{label}: no finished {c} run")
+        solo = name == "diagnostic" or len(names) == 1
+        art = "fig5_diagnostic" if solo else f"fig5_{_slug(name)}"
+        title = "Fig. 5 — ungated-prior diagnostic" + ("" if solo else f" (stage {name})")
+        suptitle = None if solo else f"Fig. 5  Ungated-prior diagnostic: stage {name}"
+        out.append(_figure_artifact(
+            art, title,
+            "(a) training return (includes the SDO bonus) and (b) deterministic return under the common "
+            "SDO-free evaluator for baseline, ungated prior and full SDO.",
+            (diag_in, dcurves) if solo else (diag_in, dcurves, name),
+            lambda d=diag_in, c=dcurves, t=suptitle: F.fig_diagnostic(d, c, title=t)))
+    return out
 
 
 def _formal(runs: pd.DataFrame, missing: list[str], *, n_boot: int, seed: int,

@@ -89,6 +89,18 @@ stages:
     seeds: [0, 1, 2]
     resources: {num_gpus: 1, group_size: 9}
 
+  # the paper's own diagnostic (section 4.6): one seed at ~1M steps and the paper's locked values
+  # (Eq. 23); here 3 updates of Table 4's 2048 x 200 batch (1,228,800 steps, the first multiple at or
+  # above 1M), so small that it runs on the CPU, with MJX's JAX physics at the same Newton 4 / 4
+  - kind: diagnostic
+    name: diagnostic_paper
+    inputs: {data: gpu_prior.yaml#data, calibration: gpu_prior.yaml#calibration_right, lock: paper_lock}
+    ppo: {total_timesteps: 1228800}
+    env: {backend: jax}
+    conditions: [baseline, ungated, sdo]
+    seeds: [0]
+    resources: {num_gpus: 0, group_size: 3}
+
   - kind: validation
     name: validation
     inputs: {data: gpu_prior.yaml#data, calibration: gpu_prior.yaml#calibration_right}

@@ -213,3 +213,30 @@ def test_fig3_reads_each_sweeps_lock_from_the_stages_table(tmp_path):
     r2 = build_report(tables, tmp_path, study="demo", provenance={}, n_boot=NB)
     assert "fig3_validation" in r2.built  # its lock changed, so the figure is rebuilt
     assert not [m for m in r2.missing if m.startswith("lock:")]
+
+
+def test_two_diagnostic_stages_get_a_figure_each_never_pooled(tmp_path):
+    """A study with the paper's short diagnostic and a longer one of its own: one Fig. 5 each, each
+    drawn from its own stage's runs only (their budgets and locks differ)."""
+    from analysis.report import _fig5_diagnostic, diagnostic_stages
+
+    st = synth_tables(0)
+    runs = st.runs
+    diag = runs[runs["stage"] == "diagnostic"]
+    assert len(diag)
+    short = diag.assign(stage="diagnostic_paper", eval_return=diag["eval_return"] + 100.0,
+                        run_key=diag["run_key"].astype(str) + "p")
+    tables = dataclasses.replace(st, runs=pd.concat([runs, short], ignore_index=True))
+    assert diagnostic_stages(tables.runs) == ["diagnostic", "diagnostic_paper"]
+    res = build_report(tables, tmp_path, study="s", provenance={}, n_boot=NB)
+    assert {"fig5_diagnostic", "fig5_diagnostic_paper"} <= set(res.built)
+    missing: list[str] = []
+    arts = {a.name: a for a in _fig5_diagnostic(tables.runs, None, missing)}
+    assert set(arts) == {"fig5_diagnostic", "fig5_diagnostic_paper"}
+    for name, stage in (("fig5_diagnostic", "diagnostic"), ("fig5_diagnostic_paper", "diagnostic_paper")):
+        d = arts[name].inputs[0]
+        assert set(d["stage"]) == {stage} and len(d) == len(diag)
+    assert arts["fig5_diagnostic_paper"].inputs[0]["eval_return"].min() > diag["eval_return"].max()
+    # a study with one diagnostic stage, whatever its name, keeps the figure's usual name
+    only = dataclasses.replace(st, runs=pd.concat([runs[runs["stage"] != "diagnostic"], short], ignore_index=True))
+    assert [a.name for a in _fig5_diagnostic(only.runs, None, [])] == ["fig5_diagnostic"]
