@@ -16,6 +16,8 @@
 # each result into $OUT as soon as it exists:
 #   jax      bench_ppo.py: ours on the JAX backend at the GPU study's Newton 2 / 2, 10 runs x 2048 envs,
 #            physics alone beside it                                  -> $OUT/ppo_jax_i2l2_n10.json
+#   warp2    Warp at Newton 4 / 4, 2 runs (4,096 worlds: one seed's pair, paper_gpu_plan.md's option (d))
+#                                                                       -> $OUT/ppo_warp_i4l4_n2.json
 #   warp10   the same on Warp at Newton 4 / 4, 10 runs (20,480 worlds) -> $OUT/ppo_warp_i4l4_n10.json
 #   warp10u  warp10 with the substeps written out (--unroll-substeps) and, with PRECISION=..., that
 #            matmul precision                                        -> $OUT/ppo_warp_i4l4_n10_unroll[_P].json
@@ -57,6 +59,7 @@ IFS=',' read -ra STEPS <<< "${1:-jax,warp10,warp20}"
 for s in "${STEPS[@]}"; do
   case "$s" in
     jax)    step jax 90 $B --n-runs 10 --solver-iterations 2 --ls-iterations 2 --no-peer --out "$OUT/ppo_jax_i2l2_n10.json" ;;
+    warp2)  step warp2 90 $B --n-runs 2 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer ${GRAPH:+--graph-mode $GRAPH} --out "$OUT/ppo_warp_i4l4_n2.json" ;;
     warp10) step warp10 90 $B --n-runs 10 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer ${GRAPH:+--graph-mode $GRAPH} --out "$OUT/ppo_warp_i4l4_n10.json" ;;
     warp10b) step warp10b 90 $B --n-runs 10 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer --compute-dtype bfloat16 --out "$OUT/ppo_warp_i4l4_n10_bf16.json" ;;
     warp10u) step warp10u 90 $B --n-runs 10 --backend warp --solver-iterations 4 --ls-iterations 4 --no-peer --unroll-substeps ${PRECISION:+--matmul-precision $PRECISION} --out "$OUT/ppo_warp_i4l4_n10_unroll${PRECISION:+_$PRECISION}.json" ;;
