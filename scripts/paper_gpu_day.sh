@@ -9,7 +9,7 @@
 # 3. gpu_store/store.tar.gz (what the study's calls carry: the store with the dataset);
 # 4. gpu_code/ (the study's pinned sdo/: reports/paper_gpu/sdo-<commit>.tar.gz, committed, made by
 #    scripts/study_code.sh), the wheels (.whl) and warp-lang
-#    staged in 30 MiB chunks (.stage0 .stage1 .stage2), unless they are there already.
+#    staged in 28 MiB chunks (.stage0 .stage1 .stage2), unless they are there already.
 # It prints the day's device calls at the end. PREP_DEVICE=0 leaves out the wheels and warp (step 4's
 # last two parts).
 set -euo pipefail
@@ -58,10 +58,23 @@ mkdir -p gpu_store
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
 if [ "${PREP_DEVICE:-1}" = 1 ]; then  # PREP_DEVICE=0: steps 1-3 only (the tests)
   ls .whl/mujoco_mjx-*.whl >/dev/null 2>&1 || ../shared/device/wheels.sh > /dev/null
+  # 28 MiB chunks: a chunk call carries the tracked tree too (33.6 MB on 2026-12-20, growing with the
+  # committed store), at most 64 MiB in all
   if [ "$(ls .stage0/part.* .stage1/part.* .stage2/part.* 2>/dev/null | wc -l)" -ne 3 ] \
-     || [ "$(stat -c %s .stage0/part.* 2>/dev/null)" != "31457280" ]; then
-    CHUNK_MB=30 ../shared/device/stage.sh warp > /dev/null
+     || [ "$(stat -c %s .stage0/part.* 2>/dev/null)" != "29360128" ]; then
+    rm -rf .stage0 .stage1 .stage2 .stage3
+    CHUNK_MB=28 ../shared/device/stage.sh warp > /dev/null
   fi
+  # every call of the day must fit: the tree (tracked and untracked, not ignored) plus its carry
+  git rev-parse --git-dir > /dev/null 2>&1 || { echo "error: $PWD is not a git checkout (the tree a call carries is git's)" >&2; exit 2; }
+  tree=$(git ls-files -co --exclude-standard -z | xargs -0 stat -L -c %s | awk '{s+=$1} END {print s+0}')
+  for carry in .whl .stage0 .stage1 .stage2 "gpu_store gpu_code"; do
+    # shellcheck disable=SC2086
+    bytes=$(( tree + $(du -cb $carry | tail -1 | cut -f1) ))
+    if [ "$bytes" -gt 67108864 ]; then
+      echo "error: the call carrying $carry would send $bytes bytes with the tree ($tree), over 64 MiB" >&2; exit 2
+    fi
+  done
 fi
 echo "ready: $(ls "$parent/runs" | wc -l) runs in $parent/runs; gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1); $code"
 cat <<TXT

@@ -98,3 +98,28 @@ def test_a_failed_dataset_run_says_why(tmp_path):
     _pinned_code(repo / "gpu_code")
     r = _run(repo, tmp_path / "paper")
     assert r.returncode == 2 and "data/dataset.npz" in r.stderr and "dataset run failed" in r.stderr, r.stderr
+
+
+def test_a_call_that_would_carry_more_than_64_mib_is_refused(tmp_path):
+    """With the device's carries staged, the script adds the tree (tracked and untracked files git
+    does not ignore) to each call's carry and refuses the day when one would pass 64 MiB."""
+    repo = _checkout(tmp_path)
+    _pinned_code(repo / "gpu_code")
+    (repo / ".gitignore").write_text(".whl/\n.stage*/\ngpu_store/\ngpu_code/\n")
+    (repo / ".whl").mkdir()
+    (repo / ".whl" / "mujoco_mjx-0-py3-none-any.whl").write_bytes(b"x")
+    for i, size in enumerate((29360128, 29360128, 1000)):  # the day's 28 MiB chunks, sparse
+        (repo / f".stage{i}").mkdir()
+        with open(repo / f".stage{i}" / f"part.0{i}", "wb") as f:
+            f.truncate(size)
+    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    day = ["bash", str(repo / "scripts" / "paper_gpu_day.sh")]
+    ok = subprocess.run([*day, str(tmp_path / "p1")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    with open(repo / "big.bin", "wb") as f:  # an untracked file that travels: 13 MB dataset + 29.4 + 30 > 64 MiB
+        f.truncate(30_000_000)
+    r = subprocess.run([*day, str(tmp_path / "p2")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "error: the call carrying .stage0 would send" in r.stderr and "over 64 MiB" in r.stderr
+    assert "Traceback" not in r.stderr
