@@ -604,10 +604,10 @@ def _fig5_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None, missing: l
     out: list[_Artifact] = []
     for name in names:
         rows = runs[runs["stage"].astype(str) == name]
-        diag = _check_rows(rows, name if name.startswith("diagnostic") else f"{name} (diagnostic)", missing)
+        diag = _check_rows(rows, name, missing)
         if diag.empty:
             continue
-        label = "diagnostic stage" if name == "diagnostic" else f"{name} stage"
+        label = f"{name} stage"
         diag_in = canonical_order(_coerce_seed(diag[["stage", "condition", "seed", "eval_return"]]))
         dcurves = None
         if curves is not None:
