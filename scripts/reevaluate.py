@@ -24,8 +24,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+from _code import use_code  # noqa: E402
 
+use_code(sys.argv[1:] if __name__ == "__main__" else [])  # --code: a pinned study's sdo/
 from sdo.io import atomic_write  # noqa: E402
 
 
@@ -73,18 +75,23 @@ def main(argv=None) -> dict:
     ap.add_argument("--check", action="store_true", help="also re-run the stage's own evaluator settings")
     ap.add_argument("--zero", action="store_true", help="also evaluate zero torque on the same starts")
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--code", default=None,
+                    help="a folder holding sdo/, or a sdo-*.tar.gz from scripts/study_code.sh: the study's "
+                         "pinned code (its hash is the code version the runs must carry)")
     args = ap.parse_args(argv)
+    if args.code is not None:
+        use_code(["--code", args.code])  # fails if sdo came from elsewhere
     if args.envs < 1 or args.steps < 1:
         _fail("--envs and --steps must be positive")
     if not args.store.is_dir():
         _fail(f"--store: {args.store} is not a folder")
     from sdo.orchestrate.plan import code_version
 
-    cv = code_version()  # SDO_CODE_VERSION pins it, as for sdo-run / sdo-report
+    cv = code_version()  # the hash of the sdo/ imported (--code), or SDO_CODE_VERSION
     runs = stage_runs(args.store, args.stage, cv)
     if not runs:
         _fail(f"--store: {args.store} has no finished run of stage '{args.stage}' with code version {cv[:12]}"
-              " (set SDO_CODE_VERSION to the runs' engine code)")
+              " (give --code with the study's pinned sdo/, or set SDO_CODE_VERSION)")
     seen: dict = {}
     for r in runs:
         cs = (r["cfg"]["condition"], r["cfg"]["seed"])
@@ -171,7 +178,7 @@ def main(argv=None) -> dict:
                                [by["sdo", s]["eval_episode_length"] for s in seeds]),
         })
         paired = dict(fam.to_dict(), seeds=seeds)
-    out = dict(stage=args.stage, envs=args.envs, steps=args.steps, seed_offset=args.seed_offset,
+    out = dict(stage=args.stage, code_version=cv, envs=args.envs, steps=args.steps, seed_offset=args.seed_offset,
                device=f"{jax.devices()[0].platform}:{getattr(jax.devices()[0], 'device_kind', '')}",
                jax=jax.__version__, wall_s=time.perf_counter() - t0, runs=rows, paired=paired,
                measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))

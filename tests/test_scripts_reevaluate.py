@@ -100,3 +100,66 @@ def test_missing_prior_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "prior_deepmimic__ramp.npz" in err, err
     assert not (tmp_path / "o.json").exists()
+
+
+def _pinned_copy(tmp_path: Path) -> tuple[Path, str]:
+    """A copy of this checkout's sdo/ with one extra file, so its code version differs from main's."""
+    import shutil
+
+    from sdo.orchestrate.plan import _code_version
+
+    pin = tmp_path / "pin"
+    shutil.copytree(ROOT / "sdo", pin / "sdo", ignore=shutil.ignore_patterns("__pycache__"))
+    (pin / "sdo" / "pinned_marker.py").write_text("# a study's pinned code\n")
+    return pin, _code_version(str(pin / "sdo"))
+
+
+def _run_script(*args: str):
+    import os
+    import subprocess
+
+    env = {k: v for k, v in os.environ.items() if k != "SDO_CODE_VERSION"}
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / "reevaluate.py"), *args],
+                          capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_code_option_runs_a_pinned_sdo_folder_or_archive(tmp_path):
+    """--code DIR and --code ARCHIVE import that sdo/, so the runs are matched on its code version."""
+    import tarfile
+
+    from sdo.orchestrate.plan import _code_version
+
+    pin, cv = _pinned_copy(tmp_path)
+    assert cv != _code_version(str(ROOT / "sdo"))
+    archive = tmp_path / "sdo-pinned.tar.gz"
+    with tarfile.open(archive, "w:gz") as tf:
+        tf.add(pin / "sdo", arcname="sdo")
+    store = tmp_path / "runs"
+    store.mkdir()
+    for code in (str(pin), str(archive)):
+        r = _run_script("--store", str(store), "--stage", "formal", "--out", str(tmp_path / "o.json"),
+                        "--code", code)
+        assert r.returncode == 2, r.stderr
+        # the error names the pinned copy's code version: the script ran that sdo/, not the checkout's
+        assert f"code version {cv[:12]}" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+    assert not (tmp_path / "o.json").exists()
+
+
+@pytest.mark.parametrize("what", ["missing", "no-sdo", "foreign-archive"])
+def test_code_option_rejects_bad_input(tmp_path, what):
+    import tarfile
+
+    bad = tmp_path / what
+    if what == "no-sdo":
+        bad.mkdir()
+    elif what == "foreign-archive":
+        (tmp_path / "x.txt").write_text("x")
+        bad = tmp_path / "foreign.tar.gz"
+        with tarfile.open(bad, "w:gz") as tf:
+            tf.add(tmp_path / "x.txt", arcname="x.txt")
+    (tmp_path / "runs").mkdir()
+    r = _run_script("--store", str(tmp_path / "runs"), "--out", str(tmp_path / "o.json"), "--code", str(bad))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --code:"), r.stderr
