@@ -44,10 +44,14 @@ def _unpack(archive: Path) -> Path:
     atexit.register(shutil.rmtree, tmp, True)
     try:
         with tarfile.open(archive, "r:*") as tf:
-            names = tf.getnames()
-            if not names or any(not (n == "sdo" or n.startswith("sdo/")) for n in names):
+            members = tf.getmembers()
+            if not members or any(not (m.name == "sdo" or m.name.startswith("sdo/")) or ".." in Path(m.name).parts
+                                  or not (m.isfile() or m.isdir()) for m in members):
                 _fail(f"--code: {archive} is not an archive of sdo/ alone (as scripts/study_code.sh makes)")
-            tf.extractall(tmp, filter="data")
+            if hasattr(tarfile, "data_filter"):  # Python >= 3.11.4
+                tf.extractall(tmp, filter="data")
+            else:
+                tf.extractall(tmp)  # members checked above: plain files and folders under sdo/
     except (OSError, tarfile.TarError) as e:
         _fail(f"--code: {archive}: cannot unpack ({e})")
     return tmp
