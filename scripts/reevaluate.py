@@ -25,15 +25,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "scripts"))
-from _code import use_code  # noqa: E402
+from _code import _fail, use_code  # noqa: E402
 
 use_code(sys.argv[1:] if __name__ == "__main__" else [])  # --code: a pinned study's sdo/
 from sdo.io import atomic_write  # noqa: E402
-
-
-def _fail(msg: str) -> None:
-    print(f"error: {msg}", file=sys.stderr)
-    raise SystemExit(2)
 
 
 def _read(path: Path) -> dict:
@@ -79,15 +74,15 @@ def main(argv=None) -> dict:
                     help="a folder holding sdo/, or a sdo-*.tar.gz from scripts/study_code.sh: the study's "
                          "pinned code (its hash is the code version the runs must carry)")
     args = ap.parse_args(argv)
-    if args.code is not None:
-        use_code(["--code", args.code])  # fails if sdo came from elsewhere
+    code_root = use_code(["--code", args.code]) if args.code is not None else None  # fails if sdo came from elsewhere
     if args.envs < 1 or args.steps < 1:
         _fail("--envs and --steps must be positive")
     if not args.store.is_dir():
         _fail(f"--store: {args.store} is not a folder")
-    from sdo.orchestrate.plan import code_version
+    from sdo.orchestrate.plan import _code_version, code_version
 
-    cv = code_version()  # the hash of the sdo/ imported (--code), or SDO_CODE_VERSION
+    # --code: the hash of that sdo/ (SDO_CODE_VERSION does not override it); else as for sdo-run
+    cv = _code_version(str(code_root / "sdo")) if code_root is not None else code_version()
     runs = stage_runs(args.store, args.stage, cv)
     if not runs:
         _fail(f"--store: {args.store} has no finished run of stage '{args.stage}' with code version {cv[:12]}"
