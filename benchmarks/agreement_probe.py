@@ -21,6 +21,9 @@ For each it reports the median d_state and its parts, the mean agreement at each
 ``tau_distance`` at which the median step would earn agreement 0.5 (``median d / ln 2``). It checks
 its own d_state against the env's: the agreement the env reports must equal ``exp(-d / tau)``.
 
+``--scale-floor-qd F`` raises the calibration's velocity scales to at least F (in the env as well),
+to see what a larger ``CalibrationConfig.scale_floor_qd`` would do to the agreement.
+
 Writes ``reports/bench/agreement_probe.json`` (atomically) unless ``--out`` says otherwise.
 """
 from __future__ import annotations
@@ -83,10 +86,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--action-std", type=float, default=0.2,
                     help="also run zero torque and the PD tracker with this Gaussian action noise (Table 4's 0.2)")
     ap.add_argument("--episode-steps", type=int, default=1000, help="EnvConfig.episode_steps (the studies': 1000)")
+    ap.add_argument("--scale-floor-qd", type=float, default=None, metavar="F",
+                    help="raise the calibration's velocity scales s_qd (Eq. 16) to at least F rad/s, in the env "
+                         "too: the agreement a calibration with CalibrationConfig.scale_floor_qd = F would give "
+                         "(the scales enter only d_state; the prior's targets and energies do not use them)")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     taus = [float(t) for t in a.tau.split(",")]
     cal = a.calibration
+    if a.scale_floor_qd is not None and not (math.isfinite(a.scale_floor_qd) and a.scale_floor_qd >= 0):
+        print(f"error: --scale-floor-qd: {a.scale_floor_qd!r} is not a finite number >= 0", file=sys.stderr)
+        raise SystemExit(2)
     if not (cal / "config.json").is_file():
         print(f"error: --calibration: {cal}/config.json: no such file", file=sys.stderr)
         raise SystemExit(2)
@@ -111,6 +121,8 @@ def main(argv=None) -> dict:
         env, sdo = env_cfg, sdo_cfg
 
     env, refs = build_control_env(ds, _Cfg, "formal", cal / "artifacts", worlds=a.envs)
+    if a.scale_floor_qd is not None:  # the env's own agreement (checked below) then uses the floored scales
+        env.params = env.params._replace(s_qd=jnp.maximum(env.params.s_qd, a.scale_floor_qd))
     p = env.params
     w = (sdo_cfg.w_pos, sdo_cfg.w_vel, sdo_cfg.w_rot)
     sdo = SDOParams.from_config(sdo_cfg)
@@ -235,7 +247,7 @@ def main(argv=None) -> dict:
             print(f"{label}: median d_state {rows[-1]['median_d_state']:.3f}", flush=True)
 
     dev = jax.devices()[0]
-    out = dict(calibration=str(cal), references=refs, envs=a.envs, steps=a.steps, seed=a.seed,
+    out = dict(calibration=str(cal), scale_floor_qd=a.scale_floor_qd, references=refs, envs=a.envs, steps=a.steps, seed=a.seed,
                sdo=sdo_cfg.model_dump(), env=env_cfg.model_dump(), taus=taus, rows=rows,
                wall_s=round(time.perf_counter() - t0, 1), device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
                measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))

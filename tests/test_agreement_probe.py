@@ -54,3 +54,12 @@ def test_velocity_shares_name_the_noisy_joints():
     row = probe.summarize("x", np.zeros(4), vel.mean(axis=1), np.zeros(4), None, [0.5], 0.5, vel_dof=vel,
                           dof_names=["root_0", "neck_x", "elbow"], top=2)
     assert row["d_vel_share_by_velocity"] == {"neck_x": pytest.approx(0.75), "elbow": pytest.approx(0.25)}
+
+
+@pytest.mark.parametrize("floor", ["-1", "nan", "inf"])
+def test_bad_scale_floor_is_refused(tmp_path, capsys, floor):
+    with pytest.raises(SystemExit) as e:
+        probe.main(["--calibration", str(tmp_path), "--scale-floor-qd", floor])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--scale-floor-qd" in err and len(err.strip().splitlines()) == 1
