@@ -18,7 +18,9 @@ velocity term and Eq. 17's rotation term (each with its weight). The policies:
   normaliser; the checkpoint may come from either backend), deterministic and sampled as in training.
 
 For each it reports the median d_state and its parts, the mean agreement at each ``--tau`` and the
-``tau_distance`` at which the median step would earn agreement 0.5 (``median d / ln 2``). It checks
+``tau_distance`` at which the median step would earn agreement 0.5 (``median d / ln 2``). It also
+asks whether the agreement follows the task: the Spearman correlation of d_state with the step's
+mimic reward, and per env the mimic return beside the gated agreement's sum (the bonus over beta). It checks
 its own d_state against the env's: the agreement the env reports must equal ``exp(-d / tau)``.
 
 ``--scale-floor-qd F`` raises the calibration's velocity scales to at least F (in the env as well),
@@ -47,10 +49,17 @@ def _parts(reward, q, qd, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx, w):
 
 
 def summarize(name: str, d_pos, d_vel, d_rot, a_env, taus, tau_run, vel_dof=None, dof_names=None,
-              top: int = 8) -> dict:
+              top: int = 8, mimic=None, gate=None, env_id=None, n_envs=None) -> dict:
     """One policy's row. ``vel_dof`` (steps, nv): each velocity's squared normalised error, whose mean
     over the nv velocities is Eq. 16's d_vel; the ``top`` velocities with the largest share of it
-    are listed by name."""
+    are listed by name.
+
+    With ``mimic`` (each kept step's imitation reward), ``gate`` (its c, Eq. 19) and ``env_id`` (the
+    env each step came from, of ``n_envs``), the row also says whether the agreement follows the task:
+    the Spearman correlation of d_state with the mimic reward over the kept steps (negative: a state
+    nearer the prior's target also imitates better; it is the same at every tau_distance, as the
+    agreement is monotone in d), and, per env over the probe's window, the mimic return, the steps
+    alive and the sum of c * a at each tau (the bonus return over beta)."""
     d = d_pos + d_vel + d_rot
     med = float(np.median(d))
     row = dict(policy=name, steps=int(d.size), median_d_state=med, mean_d_state=float(d.mean()),
@@ -65,6 +74,21 @@ def summarize(name: str, d_pos, d_vel, d_rot, a_env, taus, tau_run, vel_dof=None
         order = np.argsort(-share)[:top]
         names = dof_names or [str(i) for i in range(vel_dof.shape[1])]
         row["d_vel_share_by_velocity"] = {names[i]: float(share[i]) for i in order}
+    if mimic is not None:
+        from scipy import stats  # noqa: PLC0415
+
+        rho = stats.spearmanr(d, mimic).statistic if d.size > 2 else float("nan")
+        row["mean_mimic_reward"] = float(np.mean(mimic)) if mimic.size else float("nan")
+        row["spearman_d_state_vs_mimic"] = float(rho)
+        if gate is not None:
+            row["mean_gate_c"] = float(np.mean(gate)) if gate.size else float("nan")
+        if env_id is not None and n_envs:
+            per = lambda x: np.bincount(env_id, weights=x, minlength=n_envs)  # noqa: E731
+            row["per_env_mimic_return"] = float(per(mimic).mean())
+            row["per_env_steps_alive"] = float(np.bincount(env_id, minlength=n_envs).mean())
+            c = gate if gate is not None else np.ones_like(d)
+            row["per_env_gated_agreement_return"] = {str(t): float(per(c * np.exp(-d / t)).mean())
+                                                     for t in taus}
     if a_env is not None:
         mine = np.exp(-d / tau_run)
         row["env_agreement_mean"] = float(np.mean(a_env))
@@ -170,16 +194,19 @@ def main(argv=None) -> dict:
                 # a step that ended its episode returns the reset state: its parts are not the landed state's
                 keep = alive & (s.done < 0.5) & p.valid[traj, t]
                 alive = alive & (s.done < 0.5)
-                return (s, alive), (parts, s.metrics["a"], keep, w[1] * e_vel**2)
+                return (s, alive), (parts, s.metrics["a"], keep, w[1] * e_vel**2, s.metrics["mimic"],
+                                    s.metrics["c"])
 
             _, out = jax.lax.scan(body, (s0, jnp.ones(a.envs, bool)), jnp.arange(a.steps))
             return out
 
-        parts, a_env, keep, vel = (np.asarray(x) for x in jax.block_until_ready(run(keys)))
+        parts, a_env, keep, vel, mimic, gate = (np.asarray(x) for x in jax.block_until_ready(run(keys)))
+        env_id = np.broadcast_to(np.arange(a.envs), keep.shape).reshape(-1)
         m = keep.reshape(-1)
         parts = parts.reshape(-1, 3)[m]
         return dict(d_pos=parts[:, 0], d_vel=parts[:, 1], d_rot=parts[:, 2], a_env=a_env.reshape(-1)[m],
-                    vel_dof=vel.reshape(-1, vel.shape[-1])[m])
+                    vel_dof=vel.reshape(-1, vel.shape[-1])[m], mimic=mimic.reshape(-1)[m],
+                    gate=gate.reshape(-1)[m], env_id=env_id[m], n_envs=a.envs)
 
     kp, kd = (float(x) for x in a.gains.split(":"))
 
@@ -262,6 +289,12 @@ def main(argv=None) -> dict:
         print(f"{r['policy']:<40s} median d {r['median_d_state']:9.3f} (pos {r['median_d_pos']:.3f}, "
               f"vel {r['median_d_vel']:.3f}, rot {r['median_d_rot']:.3f})  mean a@{taus[0]:g} "
               f"{r['mean_agreement'][str(taus[0])]:.2e}  tau for a=0.5 {r['tau_for_median_agreement_half']:.2f}")
+        if "spearman_d_state_vs_mimic" in r:
+            g = r["per_env_gated_agreement_return"]
+            print(f"{'':<40s} mimic {r['mean_mimic_reward']:.3f} a step, rho(d, mimic) "
+                  f"{r['spearman_d_state_vs_mimic']:+.2f}; per env: {r['per_env_steps_alive']:.0f} steps, "
+                  f"mimic return {r['per_env_mimic_return']:.1f}, sum c*a " +
+                  ", ".join(f"{g[str(t)]:.2g} at tau {t:g}" for t in taus))
     print(f"wrote {path}")
     return out
 

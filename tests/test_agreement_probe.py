@@ -63,3 +63,25 @@ def test_bad_scale_floor_is_refused(tmp_path, capsys, floor):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--scale-floor-qd" in err and len(err.strip().splitlines()) == 1
+
+
+def test_task_alignment_fields():
+    # three envs: env 0 tracks well (small d, high mimic), env 2 badly; env 1 has no kept step
+    d_pos = np.array([0.1, 0.2, 3.0, 4.0, 5.0])
+    mimic = np.array([0.9, 0.8, 0.3, 0.2, 0.1])
+    gate = np.array([1.0, 0.5, 1.0, 1.0, 0.0])
+    env_id = np.array([0, 0, 2, 2, 2])
+    z = np.zeros(5)
+    row = probe.summarize("x", d_pos, z, z, None, [1.0, 8.0], 1.0, mimic=mimic, gate=gate, env_id=env_id,
+                          n_envs=3)
+    assert row["spearman_d_state_vs_mimic"] == pytest.approx(-1.0)
+    assert row["mean_mimic_reward"] == pytest.approx(mimic.mean())
+    assert row["mean_gate_c"] == pytest.approx(gate.mean())
+    assert row["per_env_steps_alive"] == pytest.approx(5 / 3)
+    assert row["per_env_mimic_return"] == pytest.approx(mimic.sum() / 3)
+    want = (gate * np.exp(-d_pos / 8.0)).sum() / 3
+    assert row["per_env_gated_agreement_return"]["8.0"] == pytest.approx(want)
+    # a distance that runs against the task shows up with the other sign
+    flipped = probe.summarize("x", d_pos, z, z, None, [1.0], 1.0, mimic=mimic[::-1].copy())
+    assert flipped["spearman_d_state_vs_mimic"] == pytest.approx(1.0)
+    assert "per_env_mimic_return" not in flipped
