@@ -63,3 +63,6 @@ if [ -n "${KEEP:-}" ]; then
 fi
 echo "taken in: $name ($(ls "$parent/runs" | wc -l) runs in $parent/runs; $(ls gpu_ckpt/ckpt.part.* 2>/dev/null | wc -l) checkpoint part(s);" \
   "gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1))"
+if [ -n "$parts" ]; then  # gpu_ckpt/ is git-ignored: it does not outlast this checkout
+  echo "to keep the checkpoint parts past this checkout: bash scripts/gpu_ckpt_vault.sh keep $name"
+fi

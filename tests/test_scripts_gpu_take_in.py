@@ -61,6 +61,7 @@ def test_takes_in_a_whole_call(tmp_path):
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "local" / "runs" / "abc" / "status.json").is_file()
     assert sorted(p.name for p in (work / "gpu_ckpt").iterdir()) == sorted(parts)
+    assert "gpu_ckpt_vault.sh keep c1" in r.stdout  # gpu_ckpt/ alone does not outlast the checkout
     assert (work / "gpu_calls" / "c1" / "wall.txt").is_file()
     with tarfile.open(work / "gpu_store" / "store.tar.gz") as t:
         assert "runs/abc/status.json" in t.getnames()
