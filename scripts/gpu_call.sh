@@ -50,13 +50,15 @@ export SDO_NO_REPORT=1
 export SDO_CODE_VERSION="${SDO_CODE_VERSION:-}"
 [ -z "$SDO_CODE_VERSION" ] && unset SDO_CODE_VERSION
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader; python3 -c "import jax, jaxlib, mujoco; print('jax', jax.__version__, 'jaxlib', jaxlib.__version__, 'mujoco', mujoco.__version__)"; python3 -c "from sdo.orchestrate.plan import code_version; print('code version', code_version())"; } | tee "$OUT/gpu.txt"
-STORE=/tmp/store
+STORE=${GPU_STORE_DIR:-/tmp/store}  # GPU_STORE_DIR, GPU_PARTS_DIR, STAGE_DIR: other places (the CPU rehearsal test)
+PARTS=${GPU_PARTS_DIR:-/tmp/ckpt_parts}
+STAGE=${STAGE_DIR:-/root/stage}
 mkdir -p $STORE  # kept on a warm machine: a stage cut off there resumes from its checkpoints
 # the store to continue: gpu_store/store.tar.gz when carried, else the committed reports/formal/store.tar.gz
 SRC=gpu_store/store.tar.gz; [ -f "$SRC" ] || SRC=reports/formal/store.tar.gz
 if [ -f "$SRC" ]; then tar -xzf "$SRC" -C $STORE && echo "restored the run store from $SRC"; fi
 # checkpoints brought back by earlier calls (CKPT=1), carried or staged: parts in name order
-ck=$(ls gpu_ckpt/ckpt.part.* /root/stage/ckpt.part.* 2>/dev/null | awk -F/ '{print $NF" "$0}' | sort -u -k1,1 | cut -d' ' -f2)
+ck=$(ls gpu_ckpt/ckpt.part.* "$STAGE"/ckpt.part.* 2>/dev/null | awk -F/ '{print $NF" "$0}' | sort -u -k1,1 | cut -d' ' -f2)
 if [ -n "$ck" ]; then
   # shellcheck disable=SC2086
   cat $ck | tar -xf - -C $STORE && echo "restored $(echo "$ck" | wc -l) checkpoint part(s)" \
@@ -114,15 +116,15 @@ for st in "${ONLY[@]}"; do
   (cd $STORE && find runs -name policy.msgpack -newer "$OUT/gpu.txt" | tar -czf "$OUT/policies.tar.gz.tmp" -T - \
     && mv "$OUT/policies.tar.gz.tmp" "$OUT/policies.tar.gz")
   if [ -n "${CKPT:-}" ]; then  # the newest checkpoint of each run this call wrote one for
-    (cd $STORE && find runs -path '*/checkpoints/ckpt-*.bin' -newer "$OUT/gpu.txt" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
-      | sort > "$OUT/ckpt.list" && rm -rf /tmp/ckpt_parts && mkdir -p /tmp/ckpt_parts \
-      && tar -cf - -T "$OUT/ckpt.list" | split -b 15M -d -a 2 - /tmp/ckpt_parts/ckpt.part.)
-    n=$(ls /tmp/ckpt_parts/ckpt.part.* 2>/dev/null | wc -l)
-    (cd /tmp/ckpt_parts && sha256sum ckpt.part.* > "$OUT/ckpt.sha256")
+    (cd $STORE && find runs -path '*/checkpoints/ckpt-*' \( -name '*.bin' -o -name '*.npz' \) -newer "$OUT/gpu.txt" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
+      | sort > "$OUT/ckpt.list" && rm -rf "$PARTS" && mkdir -p "$PARTS" \
+      && tar -cf - -T "$OUT/ckpt.list" | split -b 15M -d -a 2 - "$PARTS"/ckpt.part.)
+    n=$(ls "$PARTS"/ckpt.part.* 2>/dev/null | wc -l)
+    (cd "$PARTS" && sha256sum ckpt.part.* > "$OUT/ckpt.sha256")
     # a call brings back 64 MiB in all: the first three parts come back now, the rest with the
     # next command on the same warm machine, `bash scripts/gpu_ckpt_rest.sh` (nothing carried)
     rm -f "$OUT"/ckpt.part.*
-    for f in $(ls /tmp/ckpt_parts/ckpt.part.* 2>/dev/null | head -3); do cp "$f" "$OUT/"; done
+    for f in $(ls "$PARTS"/ckpt.part.* 2>/dev/null | head -3); do cp "$f" "$OUT/"; done
     echo "checkpoints: $(wc -l < "$OUT/ckpt.list") run(s) in $n part(s), $(ls "$OUT"/ckpt.part.* 2>/dev/null | wc -l) back now" | tee -a "$OUT/wall.txt"
     [ "$n" -le 3 ] || echo "the other $((n - 3)) part(s): run scripts/gpu_ckpt_rest.sh next, before the machine goes (~30 s)" | tee -a "$OUT/wall.txt"
   fi
@@ -130,8 +132,10 @@ done
 ls -la "$OUT"
 # at most 8 files come back from a call: with checkpoint parts, the small text files travel as one archive
 if [ -n "${CKPT:-}" ]; then
-  (cd "$OUT" && find . -maxdepth 1 -type f \( -name '*.txt' -o -name '*.log' -o -name ckpt.list -o -name ckpt.sha256 \) | sort > /tmp/logs.list \
-    && tar -czf /tmp/logs.tar.gz -T /tmp/logs.list && mv /tmp/logs.tar.gz logs.tar.gz && xargs rm -f < /tmp/logs.list)
+  lt=$(mktemp -d)
+  (cd "$OUT" && find . -maxdepth 1 -type f \( -name '*.txt' -o -name '*.log' -o -name ckpt.list -o -name ckpt.sha256 \) | sort > "$lt/logs.list" \
+    && tar -czf "$lt/logs.tar.gz" -T "$lt/logs.list" && mv "$lt/logs.tar.gz" logs.tar.gz && xargs rm -f < "$lt/logs.list")
+  rm -rf "$lt"
 fi
 for extra in "${@:2}"; do
   case "$extra" in

@@ -78,7 +78,7 @@ import hashlib, json, os, re, sys, datetime
 name, commit, listing = sys.argv[1], sys.argv[2], sys.argv[3]
 parts = sys.argv[4:]
 m = json.load(sys.stdin)
-ckpts = sorted(l for l in listing.splitlines() if re.search(r"/checkpoints/ckpt-\d+\.bin$", l))
+ckpts = sorted(l for l in listing.splitlines() if re.search(r"/checkpoints/ckpt-\d+\.(bin|npz)$", l))
 m["kept"].append({
     "call": name,
     "commit": commit,

@@ -23,6 +23,10 @@ set -euo pipefail
 from=${1:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
 parent=${2:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
 name=${3:-$(date -u +%Y%m%d-%H%M%S)}
+if [ -n "${KEEP:-}" ]; then  # checked before anything is taken in
+  { mkdir -p "$(dirname "$(realpath -m "$KEEP")")" && [ -w "$(dirname "$(realpath -m "$KEEP")")" ]; } 2>/dev/null \
+    || { echo "error: KEEP=$KEEP: its folder cannot be made or written" >&2; exit 2; }
+fi
 [ -f "$from/store.tar.gz" ] || { echo "error: $from/store.tar.gz: no such file (the call finished no stage?)" >&2; exit 2; }
 for f in "$from"/*.tar.gz; do
   gzip -t "$f" 2>/dev/null || { echo "error: $f: not a whole gzip archive" >&2; exit 2; }
@@ -58,8 +62,11 @@ fi
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
 if [ -n "${KEEP:-}" ]; then
   keep=$(realpath -m "$KEEP")
+  # (a failure here used to pass silently: an && list does not trip set -e)
   (cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='dataset.npz' \
-    --exclude='.quarantine' -czf "$keep.tmp" runs) && mv "$keep.tmp" "$keep" && echo "kept: $KEEP ($(du -h "$keep" | cut -f1))"
+    --exclude='.quarantine' -czf "$keep.tmp" runs) || { rm -f "$keep.tmp"; echo "error: KEEP=$KEEP: could not write it" >&2; exit 2; }
+  mv "$keep.tmp" "$keep"
+  echo "kept: $KEEP ($(du -h "$keep" | cut -f1))"
 fi
 echo "taken in: $name ($(ls "$parent/runs" | wc -l) runs in $parent/runs; $(ls gpu_ckpt/ckpt.part.* 2>/dev/null | wc -l) checkpoint part(s);" \
   "gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1))"

@@ -118,3 +118,10 @@ def test_a_call_without_checkpoints_and_the_kept_store(tmp_path):
         names = set(t.getnames())
     assert {"runs/abc/status.json", "runs/data1/status.json"} <= names
     assert not [n for n in names if n.endswith(("dataset.npz", "policy.msgpack")) or ".quarantine" in n]
+    # a KEEP that cannot be written is an error, not a silent skip (a folder not there yet is made)
+    (work / "blocked").write_text("a file, not a folder")
+    r = _run(work, str(src), str(local), "c8", env={"KEEP": "blocked/store.tar.gz"})
+    assert r.returncode == 2 and "KEEP=blocked/store.tar.gz" in r.stderr
+    assert not (work / "gpu_calls" / "c8").exists()  # refused before anything was taken in
+    r = _run(work, str(src), str(local), "c9", env={"KEEP": "reports/new/store.tar.gz"})
+    assert r.returncode == 0 and (work / "reports" / "new" / "store.tar.gz").is_file(), r.stderr
