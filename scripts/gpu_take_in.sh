@@ -62,7 +62,6 @@ fi
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
 if [ -n "${KEEP:-}" ]; then
   keep=$(realpath -m "$KEEP")
-  # (a failure here used to pass silently: an && list does not trip set -e)
   (cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='dataset.npz' \
     --exclude='.quarantine' -czf "$keep.tmp" runs) || { rm -f "$keep.tmp"; echo "error: KEEP=$KEEP: could not write it" >&2; exit 2; }
   mv "$keep.tmp" "$keep"
