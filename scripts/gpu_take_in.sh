@@ -58,12 +58,38 @@ if [ -n "$parts" ]; then
   # shellcheck disable=SC2086
   cp $parts "$tmp/" && rm -f gpu_ckpt/ckpt.part.* && mv "$tmp"/ckpt.part.* gpu_ckpt/ && rmdir "$tmp"
 fi
-(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='.quarantine' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
+# pack OUT [EXCLUDE...]: the local store as OUT.tmp (gzip), without checkpoints, set-aside runs and
+# the given artifacts. A finished run whose trained policy is left out gets runs/KEY/pruned.json
+# ({"policy.msgpack": its sha256}) in the archive: the store counts such a run as done without the
+# file (sdo.orchestrate.store, RunDir.pruned), and what needs the policy says it is not there.
+pack() {
+  local out; out=$(realpath -m "$1"); shift
+  local marks; marks=$(mktemp -d)
+  python3 - "$parent/runs" "$marks/runs" <<'PY' || { rm -rf "$marks"; return 1; }
+import json, sys
+from pathlib import Path
+src, dst = Path(sys.argv[1]), Path(sys.argv[2])
+for art in sorted(src.glob("*/artifacts.json")):
+    meta = json.loads(art.read_text()).get("policy.msgpack")
+    if isinstance(meta, dict) and isinstance(meta.get("sha256"), str):
+        d = dst / art.parent.name
+        d.mkdir(parents=True)
+        (d / "pruned.json").write_text(json.dumps({"policy.msgpack": meta["sha256"]}, indent=1) + "\n")
+PY
+  local ex=(--exclude='*/checkpoints/*' --exclude='.quarantine' --exclude='pruned.json')
+  for e in "$@"; do ex+=(--exclude="$e"); done
+  (cd "$parent" && tar "${ex[@]}" -cf "$out.tar" runs) \
+    && { [ ! -d "$marks/runs" ] || tar -rf "$out.tar" -C "$marks" runs; } \
+    && gzip -n -c "$out.tar" > "$out.tmp"
+  local rc=$?
+  rm -rf "$marks" "$out.tar"
+  return $rc
+}
+pack gpu_store/store.tar.gz policy.msgpack || { rm -f gpu_store/store.tar.gz.tmp; echo "error: gpu_store/store.tar.gz: could not write it" >&2; exit 2; }
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
 if [ -n "${KEEP:-}" ]; then
   keep=$(realpath -m "$KEEP")
-  (cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='dataset.npz' \
-    --exclude='.quarantine' -czf "$keep.tmp" runs) || { rm -f "$keep.tmp"; echo "error: KEEP=$KEEP: could not write it" >&2; exit 2; }
+  pack "$keep" policy.msgpack dataset.npz || { rm -f "$keep.tmp"; echo "error: KEEP=$KEEP: could not write it" >&2; exit 2; }
   mv "$keep.tmp" "$keep"
   echo "kept: $KEEP ($(du -h "$keep" | cut -f1))"
 fi

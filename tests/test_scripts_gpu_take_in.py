@@ -125,3 +125,38 @@ def test_a_call_without_checkpoints_and_the_kept_store(tmp_path):
     assert not (work / "gpu_calls" / "c8").exists()  # refused before anything was taken in
     r = _run(work, str(src), str(local), "c9", env={"KEEP": "reports/new/store.tar.gz"})
     assert r.returncode == 0 and (work / "reports" / "new" / "store.tar.gz").is_file(), r.stderr
+
+
+def test_the_kept_store_counts_a_run_without_its_policy_as_done(tmp_path):
+    """The committed store leaves trained policies out; each such run gets pruned.json, so a new
+    checkout's store (and the report built from it) still counts the run done, while a policy gone
+    missing without that record, or with another sha256, is still a corrupt run."""
+    from sdo.orchestrate.store import RunDir
+
+    local = tmp_path / "local"
+    run = RunDir(local / "runs", "run1")
+    run.path.mkdir(parents=True)
+    run.write_artifact("policy.msgpack", b"policy bytes" * 50)
+    run.write_results({"eval_return": 46.06})
+    run.set_status("done")
+    assert run.state() == "done"
+    src = tmp_path / "call"
+    src.mkdir()
+    _tgz(src / "store.tar.gz", {"runs/abc/status.json": b'{"status": "partial"}'})
+    work = tmp_path / "repo"
+    (work / "reports").mkdir(parents=True)
+    r = _run(work, str(src), str(local), "c10", env={"KEEP": "reports/store.tar.gz"})
+    assert r.returncode == 0, r.stderr
+    assert run.state() == "done" and not (run.path / "pruned.json").exists()  # the local store is untouched
+    for archive in (work / "reports" / "store.tar.gz", work / "gpu_store" / "store.tar.gz"):
+        new = tmp_path / archive.parent.name
+        with tarfile.open(archive) as t:
+            assert "runs/run1/artifacts/policy.msgpack" not in t.getnames()
+            t.extractall(new, filter="data")
+        copy = RunDir(new / "runs", "run1")
+        assert copy.state() == "done", copy.problems()
+        assert copy.results() == {"eval_return": 46.06}
+    (copy.path / "pruned.json").write_text('{"policy.msgpack": "' + "0" * 64 + '"}')
+    assert copy.state() == "corrupt" and "artifact missing" in copy.problems()[0]
+    (copy.path / "pruned.json").unlink()
+    assert copy.state() == "corrupt"

@@ -100,18 +100,50 @@ def test_a_failed_dataset_run_says_why(tmp_path):
     assert r.returncode == 2 and "data/dataset.npz" in r.stderr and "dataset run failed" in r.stderr, r.stderr
 
 
+WHEELS = ("mujoco-4.0.1-py3-none-any", "mujoco_core-4.0.1-cp312", "mujoco_mjx-3.17.0-py3-none-any",
+          "pydantic-2.14.4-py3-none-any", "pydantic_core-2.50.5-cp312", "annotated_types-0.8.0-py3-none-any",
+          "typing_inspection-0.4.5-py3-none-any", "pyyaml-6.0.5-cp312")
+
+
+def _wheels(d: Path, leave_out: tuple[str, ...] = ()) -> None:
+    d.mkdir()
+    for w in WHEELS:
+        if not w.startswith(leave_out):
+            (d / f"{w}.whl").write_bytes(b"x")
+
+
+def _staged(repo: Path) -> None:
+    for i, size in enumerate((29360128, 29360128, 1000)):  # the day's 28 MiB chunks, sparse
+        (repo / f".stage{i}").mkdir()
+        with open(repo / f".stage{i}" / f"part.0{i}", "wb") as f:
+            f.truncate(size)
+
+
+def test_a_day_without_the_specs_wheels_is_refused(tmp_path):
+    """The device's default wheel set lacks pydantic and pyyaml, which every gpu_call.sh call imports:
+    the day is refused (naming them) when they are missing and cannot be fetched."""
+    repo = _checkout(tmp_path)
+    _pinned_code(repo / "gpu_code")
+    (repo / ".gitignore").write_text(".whl/\n.stage*/\ngpu_store/\ngpu_code/\n")
+    _wheels(repo / ".whl", leave_out=("pydantic", "pyyaml"))
+    _staged(repo)
+    subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}", "WHEELS_CMD": "false"}
+    r = subprocess.run(["bash", str(repo / "scripts" / "paper_gpu_day.sh"), str(tmp_path / "p")], cwd=repo, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "error: .whl: no wheel for pydantic-2 pydantic_core- pyyaml-" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
 def test_a_call_that_would_carry_more_than_64_mib_is_refused(tmp_path):
     """With the device's carries staged, the script adds the tree (tracked and untracked files git
     does not ignore) to each call's carry and refuses the day when one would pass 64 MiB."""
     repo = _checkout(tmp_path)
     _pinned_code(repo / "gpu_code")
     (repo / ".gitignore").write_text(".whl/\n.stage*/\ngpu_store/\ngpu_code/\n")
-    (repo / ".whl").mkdir()
-    (repo / ".whl" / "mujoco_mjx-0-py3-none-any.whl").write_bytes(b"x")
-    for i, size in enumerate((29360128, 29360128, 1000)):  # the day's 28 MiB chunks, sparse
-        (repo / f".stage{i}").mkdir()
-        with open(repo / f".stage{i}" / f"part.0{i}", "wb") as f:
-            f.truncate(size)
+    _wheels(repo / ".whl")
+    _staged(repo)
     subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
     day = ["bash", str(repo / "scripts" / "paper_gpu_day.sh")]

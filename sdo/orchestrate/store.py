@@ -48,6 +48,7 @@ from .spec import sha256_json  # the same canonical JSON as run keys
 
 STATUS_FILE = "status.json"
 RESULTS_FILE = "results.json"
+PRUNED_FILE = "pruned.json"
 KEY_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # run keys are 16 hex digits; never a path
 IDENTITY_FIELDS = ("kind", "config", "condition", "params", "seed", "code_version", "inputs")
 
@@ -323,12 +324,14 @@ class RunDir:
         if deep:
             try:
                 table = self.artifacts()
+                pruned = self.pruned()
             except StoreError as e:
                 return out + [str(e)]
             for name, meta in table.items():
                 p = self.artifacts_dir / name
                 if not p.is_file():
-                    out.append(f"{p}: artifact missing")
+                    if pruned.get(name) != meta["sha256"]:
+                        out.append(f"{p}: artifact missing")
                     continue
                 size = p.stat().st_size
                 if "size" in meta and size != meta["size"]:
@@ -338,6 +341,16 @@ class RunDir:
                 if h != meta["sha256"]:
                     out.append(f"{p}: sha256 differs from artifacts.json (corrupt)")
         return out
+
+    def pruned(self) -> dict:
+        """``{artifact name: sha256}`` of the artifacts a copy of this store left out on purpose
+        (``pruned.json``, written by ``scripts/gpu_take_in.sh`` into the committed study store, whose
+        trained policies stay behind). A finished run missing only those is still done; its results
+        are whole, and what needs the file itself (``scripts/reevaluate.py``) says it is not there."""
+        table = read_json_checked(self.path / PRUNED_FILE, {}) or {}
+        if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in table.items()):
+            raise StoreError(self.path / PRUNED_FILE, "must map artifact names to sha256 strings")
+        return table
 
     def consumed(self) -> dict | None:
         """``{upstream key: results_hash}`` recorded when this run started (None: not recorded)."""
