@@ -56,12 +56,21 @@ STAGE=${STAGE_DIR:-/root/stage}
 mkdir -p $STORE  # kept on a warm machine: a stage cut off there resumes from its checkpoints
 # the store to continue: gpu_store/store.tar.gz when carried, else the committed reports/formal/store.tar.gz
 SRC=gpu_store/store.tar.gz; [ -f "$SRC" ] || SRC=reports/formal/store.tar.gz
-if [ -f "$SRC" ]; then tar -xzf "$SRC" -C $STORE && echo "restored the run store from $SRC"; fi
+# On a warm machine $STORE already holds the newest state of every run it trained (a group finished or
+# cut by the deadline in an earlier call); the carried store is older (made before those calls were
+# taken in), so it only adds what the warm store lacks and never overwrites a file there: restoring it
+# over the warm store put back a finished run's partial status and metrics from an earlier day, and
+# the next call trained nothing new for it but evaluated it again (2026-12-21, paper_gpu call 9).
+if [ -f "$SRC" ]; then
+  warm=$(find $STORE/runs -mindepth 1 -maxdepth 1 -type d 2>/dev/null | wc -l)
+  tar -xzf "$SRC" -C $STORE --skip-old-files && echo "restored the run store from $SRC" \
+    && { [ "$warm" -eq 0 ] || echo "kept the warm machine's store ($warm run folder(s)): the carried one only added what it lacked"; }
+fi
 # checkpoints brought back by earlier calls (CKPT=1), carried or staged: parts in name order
 ck=$(ls gpu_ckpt/ckpt.part.* "$STAGE"/ckpt.part.* 2>/dev/null | awk -F/ '{print $NF" "$0}' | sort -u -k1,1 | cut -d' ' -f2)
 if [ -n "$ck" ]; then
   # shellcheck disable=SC2086
-  cat $ck | tar -xf - -C $STORE && echo "restored $(echo "$ck" | wc -l) checkpoint part(s)" \
+  cat $ck | tar -xf - -C $STORE --skip-old-files && echo "restored $(echo "$ck" | wc -l) checkpoint part(s)" \
     || { echo "error: the checkpoint parts do not make one archive (one missing?)" | tee "$OUT/error.txt"; exit 3; }
 fi
 # the dataset run's artifact is the carried dataset file (kept out of the archive to save space), where
@@ -113,8 +122,15 @@ for st in "${ONLY[@]}"; do
   # the policies come back beside it in their own archive
   (cd $STORE && tar --exclude='*/checkpoints/*' --exclude='predictor.msgpack' --exclude='dataset.npz' \
     --exclude='policy.msgpack' -czf "$OUT/store.tar.gz.tmp" runs && mv "$OUT/store.tar.gz.tmp" "$OUT/store.tar.gz")
-  (cd $STORE && find runs -name policy.msgpack -newer "$OUT/gpu.txt" | tar -czf "$OUT/policies.tar.gz.tmp" -T - \
+  (cd $STORE && find runs -name policy.msgpack -newer "$OUT/gpu.txt" | sort | tar -czf "$OUT/policies.tar.gz.tmp" -T - \
     && mv "$OUT/policies.tar.gz.tmp" "$OUT/policies.tar.gz")
+  # a file over 16 MiB does not come back (two groups' policies are ~25 MB): then the archive comes
+  # back as 15 MiB parts, policies.part.NN with policies.sha256, which gpu_take_in.sh joins and checks
+  rm -f "$OUT"/policies.part.* "$OUT/policies.sha256"
+  if [ -f "$OUT/policies.tar.gz" ] && [ "$(stat -c %s "$OUT/policies.tar.gz")" -gt $((15 * 1024 * 1024)) ]; then
+    (cd "$OUT" && sha256sum policies.tar.gz > policies.sha256 && split -b 15M -d -a 2 policies.tar.gz policies.part. \
+      && rm policies.tar.gz && echo "policies: $(ls policies.part.* | wc -l) parts" | tee -a wall.txt)
+  fi
   if [ -n "${CKPT:-}" ]; then  # the newest checkpoint of each run this call wrote one for
     (cd $STORE && find runs -path '*/checkpoints/ckpt-*' \( -name '*.bin' -o -name '*.npz' \) -newer "$OUT/gpu.txt" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
       | sort > "$OUT/ckpt.list" && rm -rf "$PARTS" && mkdir -p "$PARTS" \

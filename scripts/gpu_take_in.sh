@@ -2,7 +2,8 @@
 # Take in what one GPU call of a multi-call study brought back (scripts/gpu_call.sh with CKPT=1):
 #   bash scripts/gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]
 #   REST=DIR bash scripts/gpu_take_in.sh ...   (DIR: what scripts/gpu_ckpt_rest.sh brought back)
-# FROM holds the call's files (store.tar.gz, policies.tar.gz, logs.tar.gz, ckpt.part.NN); STORE_PARENT
+# FROM holds the call's files (store.tar.gz, policies.tar.gz or policies.part.NN with policies.sha256,
+# logs.tar.gz, ckpt.part.NN); STORE_PARENT
 # is the folder whose runs/ is the local run store. Everything is checked before anything is touched:
 # each archive must be whole (gzip -t) and the checkpoint parts must make one tar. Then
 #   - the call's store is unpacked over STORE_PARENT/runs (newer run files replace older ones; the
@@ -28,7 +29,19 @@ if [ -n "${KEEP:-}" ]; then  # checked before anything is taken in
     || { echo "error: KEEP=$KEEP: its folder cannot be made or written" >&2; exit 2; }
 fi
 [ -f "$from/store.tar.gz" ] || { echo "error: $from/store.tar.gz: no such file (the call finished no stage?)" >&2; exit 2; }
-for f in "$from"/*.tar.gz; do
+# policies too big to come back whole come as policies.part.NN with policies.sha256 (gpu_call.sh):
+# joined here into a temporary policies.tar.gz and checked against the call's sha256
+pol="$from/policies.tar.gz"
+if ls "$from"/policies.part.* > /dev/null 2>&1; then
+  [ -f "$from/policies.sha256" ] || { echo "error: $from/policies.part.*: no policies.sha256 beside them" >&2; exit 2; }
+  [ ! -f "$pol" ] || { echo "error: $from: both policies.tar.gz and policies.part.* (which call made them?)" >&2; exit 2; }
+  joined=$(mktemp -d); trap 'rm -rf "$joined"' EXIT
+  cat "$from"/policies.part.* > "$joined/policies.tar.gz"
+  [ "$(sha256sum "$joined/policies.tar.gz" | cut -d' ' -f1)" = "$(cut -d' ' -f1 "$from/policies.sha256")" ] \
+    || { echo "error: $from/policies.part.*: joined, their sha256 is not the call's (a part missing or torn?)" >&2; exit 2; }
+  pol="$joined/policies.tar.gz"
+fi
+for f in "$from"/*.tar.gz ${joined:+"$pol"}; do
   gzip -t "$f" 2>/dev/null || { echo "error: $f: not a whole gzip archive" >&2; exit 2; }
 done
 parts=$(ls "$from"/ckpt.part.* ${REST:+"$REST"/ckpt.part.*} 2>/dev/null | awk -F/ '{print $NF" "$0}' | sort -u -k1,1 | cut -d' ' -f2 || true)
@@ -47,9 +60,9 @@ if [ -n "$parts" ]; then
 fi
 mkdir -p "$parent/runs" gpu_policies "gpu_calls/$name" gpu_ckpt gpu_store
 tar -xzf "$from/store.tar.gz" -C "$parent"
-if [ -f "$from/policies.tar.gz" ]; then
-  cp "$from/policies.tar.gz" "gpu_policies/$name.tar.gz.tmp" && mv "gpu_policies/$name.tar.gz.tmp" "gpu_policies/$name.tar.gz"
-  tar -xzf "$from/policies.tar.gz" -C "$parent"
+if [ -f "$pol" ]; then
+  cp "$pol" "gpu_policies/$name.tar.gz.tmp" && mv "gpu_policies/$name.tar.gz.tmp" "gpu_policies/$name.tar.gz"
+  tar -xzf "$pol" -C "$parent"
 fi
 [ -f "$from/logs.tar.gz" ] && tar -xzf "$from/logs.tar.gz" -C "gpu_calls/$name"
 for f in "$from"/*.txt "$from"/*.log "$from"/*.json; do if [ -f "$f" ]; then cp "$f" "gpu_calls/$name/"; fi; done

@@ -5,6 +5,7 @@ import hashlib
 import io
 import shutil
 import subprocess
+import sys
 import tarfile
 from pathlib import Path
 
@@ -160,3 +161,69 @@ def test_the_kept_store_counts_a_run_without_its_policy_as_done(tmp_path):
     assert copy.state() == "corrupt" and "artifact missing" in copy.problems()[0]
     (copy.path / "pruned.json").unlink()
     assert copy.state() == "corrupt"
+
+
+def test_policies_that_came_back_in_parts_are_joined_and_checked(tmp_path):
+    """Two groups' policies (~25 MB) do not come back as one file (16 MiB at most), so gpu_call.sh
+    splits them into policies.part.NN with policies.sha256; a torn or missing part is refused before
+    anything is taken in."""
+    src = tmp_path / "call"
+    src.mkdir()
+    _tgz(src / "store.tar.gz", {"runs/abc/status.json": b'{"status": "done"}'})
+    _tgz(tmp_path / "policies.tar.gz", {"runs/abc/artifacts/policy.msgpack": bytes(range(256)) * 300})
+    whole = (tmp_path / "policies.tar.gz").read_bytes()
+    half = len(whole) // 2
+    (src / "policies.part.00").write_bytes(whole[:half])
+    (src / "policies.part.01").write_bytes(whole[half:-1])  # torn: its last byte missing
+    (src / "policies.sha256").write_text(f"{hashlib.sha256(whole).hexdigest()}  policies.tar.gz\n")
+    work = tmp_path / "repo"
+    work.mkdir()
+    local = tmp_path / "local"
+    r = _run(work, str(src), str(local), "c11")
+    assert r.returncode == 2 and "policies.part" in r.stderr and "sha256" in r.stderr, r.stderr
+    assert not local.exists() and not (work / "gpu_policies").exists()
+    (src / "policies.part.01").write_bytes(whole[half:])
+    r = _run(work, str(src), str(local), "c11")
+    assert r.returncode == 0, r.stderr
+    assert (local / "runs/abc/artifacts/policy.msgpack").read_bytes() == bytes(range(256)) * 300
+    assert (work / "gpu_policies" / "c11.tar.gz").read_bytes() == whole
+    (src / "policies.sha256").unlink()
+    r = _run(work, str(src), str(local), "c12")
+    assert r.returncode == 2 and "no policies.sha256" in r.stderr
+
+
+def test_a_warm_machines_store_is_not_overwritten_by_the_carried_one(tmp_path):
+    """On a warm machine the store left by the last call is newer than the carried one: restoring the
+    carried store only adds what is missing (2026-12-21: it put an earlier day's partial status back
+    over a finished run)."""
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    (repo / "experiments").mkdir()
+    shutil.copy(SCRIPT.parent / "gpu_call.sh", repo / "scripts" / "gpu_call.sh")
+    (repo / "experiments" / "x.yaml").write_text("study: x\nstages: []\n")
+    (repo / "gpu_store").mkdir()
+    _tgz(repo / "gpu_store" / "store.tar.gz", {"runs/old/status.json": b'{"status": "partial"}',
+                                                 "runs/old/metrics.jsonl": b'{"step": 1}\n',
+                                                 "runs/new/status.json": b'{"status": "done"}'})
+    store = tmp_path / "machine" / "store"
+    (store / "runs" / "old").mkdir(parents=True)
+    (store / "runs" / "old" / "status.json").write_text('{"status": "done"}')
+    (store / "runs" / "old" / "metrics.jsonl").write_text('{"step": 1}\n{"step": 2}\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "OUT": str(out), "SKIP_INSTALL": "1", "SPEC": "experiments/x.yaml",
+           "GPU_STORE_DIR": str(store), "GPU_PARTS_DIR": str(tmp_path / "machine" / "parts"),
+           "STAGE_DIR": str(tmp_path / "machine" / "stage")}
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "-"], cwd=repo, capture_output=True, text=True,
+                       env=env, timeout=60)
+    assert "restored the run store" in r.stdout and "kept the warm machine's store (1 run folder(s))" in r.stdout, \
+        r.stdout + r.stderr
+    assert (store / "runs" / "old" / "status.json").read_text() == '{"status": "done"}'
+    assert (store / "runs" / "old" / "metrics.jsonl").read_text() == '{"step": 1}\n{"step": 2}\n'
+    assert (store / "runs" / "new" / "status.json").read_text() == '{"status": "done"}'  # added
+    # a fresh machine (empty store) gets the carried store whole
+    fresh = tmp_path / "fresh" / "store"
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "-"], cwd=repo, capture_output=True, text=True,
+                       env={**env, "GPU_STORE_DIR": str(fresh)}, timeout=60)
+    assert "kept the warm" not in r.stdout, r.stdout
+    assert (fresh / "runs" / "old" / "status.json").read_text() == '{"status": "partial"}'
