@@ -436,7 +436,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
     for sec in sections:
         artifacts += sec.artifacts
     _write_section_json(out, sections)
-    artifacts += _training_curves(curves)
+    artifacts += _training_curves(curves, runs)
     artifacts += _table_zero_action(runs, missing)
     artifacts += _table3_roles(tables, missing)
     artifacts += _table4_settings(tables, missing)
@@ -806,18 +806,30 @@ def _write_section_json(out: Path, sections: Sequence[_Section]) -> None:
             f.unlink()
 
 
-def _training_curves(curves: pd.DataFrame | None) -> list[_Artifact]:
-    """One training-curve figure per stage."""
+def _training_curves(curves: pd.DataFrame | None, runs: pd.DataFrame | None = None) -> list[_Artifact]:
+    """One training-curve figure per stage. Runs that are not finished (cut by a deadline, or
+    waiting to resume) still draw their curves up to where they stopped; the caption and the title
+    say how many of the drawn runs those are, from ``runs``' status."""
     out = []
     if curves is None:
         return out
+    status = {}
+    if runs is not None and {"run_key", "status"} <= set(runs.columns):
+        status = dict(zip(runs["run_key"].astype(str), runs["status"]))
     for stage, g in curves.groupby("stage", sort=True):
         g = canonical_order(g.copy())
         name = "curves_" + _slug(stage)
+        keys = sorted(set(g["run_key"].astype(str))) if "run_key" in g.columns else []
+        open_ = [k for k in keys if k in status and str(status[k]).lower() not in COMPLETE_STATUSES]
+        caption = "Training metrics per condition, mean ± sd over seeds."
+        title = f"Training curves: {stage} (mean ± sd over seeds)"
+        if open_:
+            caption += (f" {len(open_)} of the {len(keys)} runs drawn are not finished; their curves end "
+                        "where they stopped, and the band's seed count falls there.")
+            title = f"Training curves: {stage} (mean ± sd over seeds; {len(open_)} of {len(keys)} runs unfinished)"
         out.append(_figure_artifact(
-            name, f"Training curves — {stage}",
-            "Training metrics per condition, mean ± sd over seeds.", (g,),
-            lambda g=g, stage=stage: F.fig_training_curves(g, title=f"Training curves: {stage} (mean ± sd over seeds)")))
+            name, f"Training curves — {stage}", caption, (g, pd.DataFrame({"unfinished": open_}, dtype=str)),
+            lambda g=g, title=title: F.fig_training_curves(g, title=title)))
     return out
 
 

@@ -120,9 +120,12 @@ def test_partial_store(tmp_path):
     assert paired["comparisons"]["return"]["n"] == 3
     page = (tmp_path / "index.html").read_text()
     assert "seed=4 (running)" in page
-    # a later, complete store: the missing figures appear, stale Fig. 6 is rebuilt
+    # the formal curves still draw the two unfinished runs, and say so
+    assert "2 of the 10 runs drawn are not finished" in page
+    # a later, complete store: the missing figures appear, stale Fig. 6 and the curves are rebuilt
     res2 = build_report(st, tmp_path, study="partial", provenance={}, n_boot=NB)
-    assert {"fig5_diagnostic", "fig4_spearman", "fig6_paired"} <= set(res2.built)
+    assert {"fig5_diagnostic", "fig4_spearman", "fig6_paired", "curves_formal"} <= set(res2.built)
+    assert "runs drawn are not finished" not in (tmp_path / "index.html").read_text()
     assert res2.missing == []
 
 
