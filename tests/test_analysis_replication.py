@@ -1,0 +1,75 @@
+"""analysis.replication on generated runs tables (two executions of the same keys)."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.replication import compare_executions
+
+
+def _table(values: dict[tuple[str, int], float], stage: str = "powered") -> pd.DataFrame:
+    rows = [{"stage": stage, "condition": c, "seed": s, "status": "done", "eval_return": v}
+            for (c, s), v in values.items()]
+    rows.append({"stage": stage, "condition": "baseline", "seed": 99, "status": "todo", "eval_return": np.nan})
+    return pd.DataFrame(rows)
+
+
+def test_two_executions_are_compared_run_by_run_and_seed_by_seed():
+    a = {("baseline", 1): 10.0, ("sdo", 1): 11.0, ("baseline", 2): 20.0, ("sdo", 2): 19.0,
+         ("baseline", 3): 30.0, ("sdo", 3): 33.0, ("baseline", 4): 5.0, ("sdo", 4): 5.0}
+    b = {k: v + (1.0 if k[0] == "sdo" else 0.0) for k, v in a.items()}  # every sdo run +1 in b
+    b[("baseline", 7)] = 1.0  # a seed only b has: left out
+    r = compare_executions(_table(a), _table(b), stage="powered", label_a="x", label_b="y")
+    assert (r.n_runs, r.n_seeds, r.seeds) == (8, 4, (1, 2, 3, 4))
+    assert r.run_diff_mean == pytest.approx(0.5)
+    assert r.run_diff_max_abs == pytest.approx(1.0)
+    assert r.paired_diff_a == (1.0, -1.0, 3.0, 0.0)
+    assert r.paired_diff_b == (2.0, 0.0, 4.0, 1.0)
+    assert r.paired_diff_corr == pytest.approx(1.0)
+    assert r.paired_diff_change_sd == pytest.approx(0.0)
+    assert r.mean_diff_b - r.mean_diff_a == pytest.approx(1.0)
+
+
+def test_seeds_whose_effect_does_not_survive_a_rerun_show_it():
+    rng = np.random.default_rng(0)
+    a, b = {}, {}
+    for s in range(30):
+        for c in ("baseline", "sdo"):
+            a[(c, s)] = 100 + rng.normal(0, 5)
+            b[(c, s)] = 100 + rng.normal(0, 5)  # an independent rerun: nothing of the seed survives
+    r = compare_executions(_table(a), _table(b), stage="powered")
+    assert abs(r.run_corr) < 0.4 and abs(r.paired_diff_corr) < 0.4
+    assert r.paired_diff_change_sd > 6  # sqrt(4) * 5 = 10 in expectation
+
+
+def test_bad_tables_are_refused_with_what_is_wrong(tmp_path):
+    a = _table({("baseline", 1): 1.0, ("sdo", 1): 2.0})
+    with pytest.raises(ValueError, match="fewer than two seeds"):
+        compare_executions(a, a, stage="powered")
+    dup = pd.concat([a, a])
+    with pytest.raises(ValueError, match="seed 1 appears twice"):
+        compare_executions(dup, a, stage="powered")
+    with pytest.raises(ValueError, match=r"missing column\(s\) \['eval_return'\]"):
+        compare_executions(a.drop(columns="eval_return"), a, stage="powered")
+    # the CLI: one line, exit 2, nothing written
+    pa = tmp_path / "a.csv"
+    a.to_csv(pa, index=False)
+    out = tmp_path / "r.json"
+    p = subprocess.run([sys.executable, "-m", "analysis.replication", str(pa), str(tmp_path / "none.csv"),
+                        "--stage", "powered", "--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "none.csv" in p.stderr and not out.exists()
+
+
+def test_cli_writes_the_comparison(tmp_path):
+    a = {("baseline", s): float(s) for s in range(3)} | {("sdo", s): float(s) + 1 for s in range(3)}
+    for name, vals in (("a", a), ("b", {k: v * 2 for k, v in a.items()})):
+        _table(vals).to_csv(tmp_path / f"{name}.csv", index=False)
+    out = tmp_path / "r.json"
+    p = subprocess.run([sys.executable, "-m", "analysis.replication", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"),
+                        "--stage", "powered", "--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(out.read_text())
+    assert doc["n_seeds"] == 3 and doc["mean_diff_a"] == pytest.approx(1.0) and doc["mean_diff_b"] == pytest.approx(2.0)
