@@ -3,7 +3,9 @@
 #   bash scripts/gpu_call.sh STAGE[,STAGE...] [bench]      (STAGE "-": no stage, e.g. "- bench")
 # Installs the carried wheels (.whl) into /tmp/site, restores the run store (gpu_store/store.tar.gz
 # if carried, else the committed reports/formal/store.tar.gz), runs `sdo-run experiments/gpu.yaml --only STAGE $SETS` in-process without MLflow for each
-# STAGE in turn (each under what is left of DEADLINE_S seconds, default 540), and after each one
+# STAGE in turn (each under what is left of DEADLINE_S seconds, default 540: at the deadline a stage
+# gets SIGTERM and goes on to its next checkpoint, GRACE_S (default 30) later it is killed, so give the
+# call a timeout of at least DEADLINE_S + GRACE_S + ~20 s of packing), and after each one
 # packs the store (minus checkpoints, trained policies and the 250 MB predictor weights) into
 # $OUT/store.tar.gz and the policies this call trained into $OUT/policies.tar.gz, so a call cut short
 # still brings back every stage it finished.
@@ -54,6 +56,10 @@ STORE=${GPU_STORE_DIR:-/tmp/store}  # GPU_STORE_DIR, GPU_PARTS_DIR, STAGE_DIR: o
 PARTS=${GPU_PARTS_DIR:-/tmp/ckpt_parts}
 STAGE=${STAGE_DIR:-/root/stage}
 mkdir -p $STORE  # kept on a warm machine: a stage cut off there resumes from its checkpoints
+# what this machine trained is what is newer than its first call's marker: the policies and checkpoints
+# of a call killed before it packed them come back with the next call on the same warm machine
+# (2026-12-21: a call killed at the tool's limit lost 16 policies, since the next one sent only its own)
+MARK=$STORE/.machine_since; [ -f "$MARK" ] || touch "$MARK"
 # the store to continue: gpu_store/store.tar.gz when carried, else the committed reports/formal/store.tar.gz
 SRC=gpu_store/store.tar.gz; [ -f "$SRC" ] || SRC=reports/formal/store.tar.gz
 # On a warm machine $STORE already holds the newest state of every run it trained (a group finished or
@@ -73,6 +79,8 @@ if [ -n "$ck" ]; then
   cat $ck | tar -xf - -C $STORE --skip-old-files && echo "restored $(echo "$ck" | wc -l) checkpoint part(s)" \
     || { echo "error: the checkpoint parts do not make one archive (one missing?)" | tee "$OUT/error.txt"; exit 3; }
 fi
+# policies carried in gpu_policies/*.tar.gz (e.g. a stage's finished runs, below; or for reeval)
+for t in gpu_policies/*.tar.gz; do [ -f "$t" ] && tar -xzf "$t" -C $STORE --skip-old-files; done
 # the dataset run's artifact is the carried dataset file (kept out of the archive to save space), where
 # it is that run's file: a dataset built with other roles (e.g. data.yaml's) has another sha256, and
 # then the carried store must hold it (gpu_store/store.tar.gz, paper_gpu_plan.md)
@@ -103,6 +111,36 @@ run_bench() {
       --out "$OUT/ppo_${tag}i${it%/*}l${it#*/}.json" 2>&1 | tail -3
   done
 }
+# A finished run whose trained policy was left out of the carried store (to fit the 64 MiB a call
+# carries) is done to main's store (runs/KEY/pruned.json), but the study's pinned code may predate
+# pruned.json: then it finds the artifact missing, sets the run aside as corrupt and trains it again.
+# 2026-12-21 that retrained all 32 finished powered runs (~1,000 s of GPU). So a stage to run that holds
+# such runs is refused here, before any GPU time, unless their policies are carried (gpu_policies/).
+if ! grep -q "pruned" sdo/orchestrate/store.py 2>/dev/null && [ "$1" != "-" ]; then
+  bad=$(python3 - "$STORE/runs" "$1" <<'PY'
+import json, sys
+from pathlib import Path
+root, stages = Path(sys.argv[1]), set(sys.argv[2].split(","))
+n = {}
+for st in root.glob("*/status.json"):
+    d = st.parent
+    try:
+        if json.loads(st.read_text()).get("status") != "done":
+            continue
+        stage = json.loads((d / "config.json").read_text()).get("stage")
+        arts = json.loads((d / "artifacts.json").read_text()) if (d / "artifacts.json").is_file() else {}
+    except (OSError, ValueError):
+        continue
+    if stage in stages and any(not (d / "artifacts" / a).is_file() for a in arts):
+        n[stage] = n.get(stage, 0) + 1
+print("; ".join(f"{k}: {v}" for k, v in sorted(n.items())))
+PY
+)
+  if [ -n "$bad" ]; then
+    echo "error: finished runs without their artifacts ($bad run(s)): this sdo/ has no pruned.json, so it would train them again; carry their policies (gpu_policies/*.tar.gz) or leave the stage out" | tee "$OUT/error.txt"
+    exit 2
+  fi
+fi
 EXTRAS=" ${*:2} "
 if [[ "$EXTRAS" == *" bench "* ]] && [ -n "${BENCH_FIRST:-}" ]; then run_bench; fi
 T_START=$(date +%s)
@@ -115,14 +153,14 @@ for st in "${ONLY[@]}"; do
   if [ "$left" -lt 30 ]; then echo "skip $st: ${left} s left" | tee -a "$OUT/wall.txt"; continue; fi
   T0=$(date +%s)
   # shellcheck disable=SC2086
-  timeout "$left" python3 -m sdo.orchestrate.cli "$SPEC" --executor inprocess --no-mlflow \
+  timeout -k "${GRACE_S:-30}" "$left" python3 -m sdo.orchestrate.cli "$SPEC" --executor inprocess --no-mlflow \
     --store $STORE/runs --only "$st" ${SETS:-} 2>&1 | grep -v "steps/s" | tee -a "$OUT/stages.log" | tail -25
   echo "stage $st wall: $(( $(date +%s) - T0 )) s (limit $left s)" | tee -a "$OUT/wall.txt"
   # the store without the trained policies (0.8 MB a run, incompressible) travels in every later call;
   # the policies come back beside it in their own archive
   (cd $STORE && tar --exclude='*/checkpoints/*' --exclude='predictor.msgpack' --exclude='dataset.npz' \
     --exclude='policy.msgpack' -czf "$OUT/store.tar.gz.tmp" runs && mv "$OUT/store.tar.gz.tmp" "$OUT/store.tar.gz")
-  (cd $STORE && find runs -name policy.msgpack -newer "$OUT/gpu.txt" | sort | tar -czf "$OUT/policies.tar.gz.tmp" -T - \
+  (cd $STORE && find runs -name policy.msgpack -newer "$MARK" | sort | tar -czf "$OUT/policies.tar.gz.tmp" -T - \
     && mv "$OUT/policies.tar.gz.tmp" "$OUT/policies.tar.gz")
   # a file over 16 MiB does not come back (two groups' policies are ~25 MB): then the archive comes
   # back as 15 MiB parts, policies.part.NN with policies.sha256, which gpu_take_in.sh joins and checks
@@ -132,7 +170,7 @@ for st in "${ONLY[@]}"; do
       && rm policies.tar.gz && echo "policies: $(ls policies.part.* | wc -l) parts" | tee -a wall.txt)
   fi
   if [ -n "${CKPT:-}" ]; then  # the newest checkpoint of each run this call wrote one for
-    (cd $STORE && find runs -path '*/checkpoints/ckpt-*' \( -name '*.bin' -o -name '*.npz' \) -newer "$OUT/gpu.txt" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
+    (cd $STORE && find runs -path '*/checkpoints/ckpt-*' \( -name '*.bin' -o -name '*.npz' \) -newer "$MARK" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
       | sort > "$OUT/ckpt.list" && rm -rf "$PARTS" && mkdir -p "$PARTS" \
       && tar -cf - -T "$OUT/ckpt.list" | split -b 15M -d -a 2 - "$PARTS"/ckpt.part.)
     n=$(ls "$PARTS"/ckpt.part.* 2>/dev/null | wc -l)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import os
 import shutil
 import subprocess
 import sys
@@ -227,3 +228,74 @@ def test_a_warm_machines_store_is_not_overwritten_by_the_carried_one(tmp_path):
                        env={**env, "GPU_STORE_DIR": str(fresh)}, timeout=60)
     assert "kept the warm" not in r.stdout, r.stdout
     assert (fresh / "runs" / "old" / "status.json").read_text() == '{"status": "partial"}'
+
+
+def _fake_repo(tmp_path: Path, *, pruned_aware: bool) -> tuple[Path, dict]:
+    """A checkout with gpu_call.sh, a spec and an sdo/ whose store knows pruned.json or not; no CLI
+    (the stage itself fails at once), and the env of a CPU rehearsal of a GPU call."""
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    (repo / "experiments").mkdir()
+    (repo / "sdo" / "orchestrate").mkdir(parents=True)
+    (repo / "sdo" / "orchestrate" / "store.py").write_text("PRUNED_FILE = 'pruned.json'\n" if pruned_aware else "X = 1\n")
+    shutil.copy(SCRIPT.parent / "gpu_call.sh", repo / "scripts" / "gpu_call.sh")
+    (repo / "experiments" / "x.yaml").write_text("study: x\nstages: []\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "OUT": str(out), "SKIP_INSTALL": "1",
+           "SPEC": "experiments/x.yaml", "GPU_STORE_DIR": str(tmp_path / "machine" / "store"),
+           "GPU_PARTS_DIR": str(tmp_path / "machine" / "parts"), "STAGE_DIR": str(tmp_path / "machine" / "stage")}
+    return repo, env
+
+
+def _done_run(stage: str) -> dict[str, bytes]:
+    return {"runs/k1/status.json": b'{"status": "done"}',
+            "runs/k1/config.json": ('{"stage": "%s"}' % stage).encode(),
+            "runs/k1/artifacts.json": b'{"policy.msgpack": {"sha256": "00", "size": 1}}',
+            "runs/k1/results.json": b"{}"}
+
+
+def test_a_stage_whose_finished_runs_lack_their_policies_is_refused_before_it_trains(tmp_path):
+    """The study's pinned sdo/ predates pruned.json: a finished run without its policy would be set
+    aside and trained again (2026-12-21: all 32 finished powered runs). gpu_call.sh refuses first."""
+    repo, env = _fake_repo(tmp_path, pruned_aware=False)
+    (repo / "gpu_store").mkdir()
+    _tgz(repo / "gpu_store" / "store.tar.gz", _done_run("powered"))
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "powered"], cwd=repo, capture_output=True, text=True,
+                       env=env, timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "finished runs without their artifacts (powered: 1 run(s))" in r.stdout
+    assert not (Path(env["OUT"]) / "stages.log").exists()  # nothing ran
+    # another stage is not held up by it
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "formal_live"], cwd=repo, capture_output=True, text=True,
+                       env=env, timeout=60)
+    assert "finished runs without" not in r.stdout and (Path(env["OUT"]) / "stages.log").exists()
+    # the policies carried: the stage may run
+    (repo / "gpu_policies").mkdir()
+    _tgz(repo / "gpu_policies" / "c.tar.gz", {"runs/k1/artifacts/policy.msgpack": b"p"})
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "powered"], cwd=repo, capture_output=True, text=True,
+                       env=env, timeout=60)
+    assert "finished runs without" not in r.stdout, r.stdout
+    # an sdo/ that knows pruned.json is not checked
+    repo2, env2 = _fake_repo(tmp_path / "b", pruned_aware=True)
+    (repo2 / "gpu_store").mkdir()
+    _tgz(repo2 / "gpu_store" / "store.tar.gz", _done_run("powered"))
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "powered"], cwd=repo2, capture_output=True, text=True,
+                       env=env2, timeout=60)
+    assert "finished runs without" not in r.stdout
+
+
+def test_policies_a_killed_call_left_on_the_machine_come_back_with_the_next_call(tmp_path):
+    """A call killed at the tool's limit packs nothing; what it trained is still on the warm machine and
+    comes back with the next call (2026-12-21: 16 policies were lost so)."""
+    repo, env = _fake_repo(tmp_path, pruned_aware=True)
+    store = Path(env["GPU_STORE_DIR"])
+    (store / "runs" / "k1" / "artifacts").mkdir(parents=True)
+    (store / ".machine_since").touch()  # the machine's first call
+    os.utime(store / ".machine_since", (1_000_000_000, 1_000_000_000))
+    (store / "runs" / "k1" / "artifacts" / "policy.msgpack").write_bytes(b"trained by the killed call")
+    (store / "runs" / "k1" / "status.json").write_text('{"status": "done"}')
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "powered"], cwd=repo, capture_output=True, text=True,
+                       env=env, timeout=60)
+    with tarfile.open(Path(env["OUT"]) / "policies.tar.gz") as t:
+        assert t.getnames() == ["runs/k1/artifacts/policy.msgpack"], r.stdout + r.stderr

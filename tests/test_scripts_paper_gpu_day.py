@@ -136,22 +136,47 @@ def test_a_day_without_the_specs_wheels_is_refused(tmp_path):
     assert "Traceback" not in r.stderr
 
 
-def test_a_call_that_would_carry_more_than_64_mib_is_refused(tmp_path):
-    """With the device's carries staged, the script adds the tree (tracked and untracked files git
-    does not ignore) to each call's carry and refuses the day when one would pass 64 MiB."""
+FAKE_STAGE = """#!/usr/bin/env bash
+# stands in for ../shared/device/stage.sh warp: 83 MB of sparse parts of CHUNK_MB MiB, .stage0, .stage1, ...
+left=83000000; c=$((CHUNK_MB * 1048576)); i=0
+while [ $left -gt 0 ]; do
+  s=$c; [ $left -lt $c ] && s=$left
+  mkdir -p .stage$i && truncate -s $s .stage$i/part.$(printf %02d $i)
+  left=$((left - s)); i=$((i + 1))
+done
+"""
+
+
+def test_warp_is_staged_in_chunks_that_fit_beside_the_tree(tmp_path):
+    """Each call carries the tree (tracked and untracked files git does not ignore) with its carry, at
+    most 63 MiB here (the device refused 66.88 MB on 2026-12-21). The wheels go in two calls; warp-lang
+    is staged in chunks as big as fit beside the tree; a tree that leaves too little is refused."""
     repo = _checkout(tmp_path)
     _pinned_code(repo / "gpu_code")
-    (repo / ".gitignore").write_text(".whl/\n.stage*/\ngpu_store/\ngpu_code/\n")
+    (repo / ".gitignore").write_text(".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\n")
     _wheels(repo / ".whl")
     _staged(repo)
+    (tmp_path / "stage.sh").write_text(FAKE_STAGE)
     subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "STAGE_CMD": f"bash {tmp_path / 'stage.sh'}"}
     day = ["bash", str(repo / "scripts" / "paper_gpu_day.sh")]
     ok = subprocess.run([*day, str(tmp_path / "p1")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
     assert ok.returncode == 0, ok.stdout + ok.stderr
-    with open(repo / "big.bin", "wb") as f:  # an untracked file that travels: 13 MB dataset + 29.4 + 30 > 64 MiB
-        f.truncate(30_000_000)
+    assert sorted(p.name for p in (repo / ".whl_a").iterdir()) == sorted(p.name for p in (repo / ".whl").iterdir()
+                                                                      if "mujoco_core" in p.name or "mujoco_studio" in p.name)
+    assert list((repo / ".whl_a").iterdir()) and \
+        len(list((repo / ".whl_a").iterdir())) + len(list((repo / ".whl_b").iterdir())) == len(WHEELS)
+    assert 'carry [".stage2"]' in ok.stdout and ".stage3" not in ok.stdout  # the 28 MiB chunks were kept
+    with open(repo / "big.bin", "wb") as f:  # an untracked file that travels: 28 MiB chunks no longer fit
+        f.truncate(20_000_000)
     r = subprocess.run([*day, str(tmp_path / "p2")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    sizes = [p.stat().st_size for p in sorted(repo.glob(".stage*/part.*"))]
+    assert len(sizes) == 4 and sizes[0] < 28 * 1048576 and sum(sizes) == 83_000_000
+    assert 'carry [".stage3"]' in r.stdout and "6. carry" in r.stdout and '7. carry ["gpu_store", "gpu_code"]' in r.stdout
+    with open(repo / "big.bin", "wb") as f:
+        f.truncate(60_000_000)
+    r = subprocess.run([*day, str(tmp_path / "p3")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 2, r.stdout + r.stderr
-    assert "error: the call carrying .stage0 would send" in r.stderr and "over 64 MiB" in r.stderr
-    assert "Traceback" not in r.stderr
+    assert "leaves under 8 MiB a call for warp-lang's chunks" in r.stderr and "Traceback" not in r.stderr
