@@ -169,8 +169,11 @@ for st in "${ONLY[@]}"; do
     (cd "$OUT" && sha256sum policies.tar.gz > policies.sha256 && split -b 15M -d -a 2 policies.tar.gz policies.part. \
       && rm policies.tar.gz && echo "policies: $(ls policies.part.* | wc -l) parts" | tee -a wall.txt)
   fi
-  if [ -n "${CKPT:-}" ]; then  # the newest checkpoint of each run this call wrote one for
+  if [ -n "${CKPT:-}" ]; then  # the newest checkpoint of each unfinished run this machine wrote one for
+    # (a finished run needs none to go on; without this filter a day's earlier stages on the same
+    # machine would send all their checkpoints too)
     (cd $STORE && find runs -path '*/checkpoints/ckpt-*' \( -name '*.bin' -o -name '*.npz' \) -newer "$MARK" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
+      | while read -r f; do grep -q '"status": *"done"' "${f%%/checkpoints/*}/status.json" 2>/dev/null || echo "$f"; done \
       | sort > "$OUT/ckpt.list" && rm -rf "$PARTS" && mkdir -p "$PARTS" \
       && tar -cf - -T "$OUT/ckpt.list" | split -b 15M -d -a 2 - "$PARTS"/ckpt.part.)
     n=$(ls "$PARTS"/ckpt.part.* 2>/dev/null | wc -l)

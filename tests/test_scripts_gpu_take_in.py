@@ -299,3 +299,24 @@ def test_policies_a_killed_call_left_on_the_machine_come_back_with_the_next_call
                        env=env, timeout=60)
     with tarfile.open(Path(env["OUT"]) / "policies.tar.gz") as t:
         assert t.getnames() == ["runs/k1/artifacts/policy.msgpack"], r.stdout + r.stderr
+
+
+def test_checkpoints_come_back_for_unfinished_runs_only(tmp_path):
+    """CKPT=1 sends the newest checkpoint of each run this machine trained that is not finished: a
+    finished run (e.g. an earlier stage of the day on the same machine) needs none to go on."""
+    repo, env = _fake_repo(tmp_path, pruned_aware=True)
+    store = Path(env["GPU_STORE_DIR"])
+    (store).mkdir(parents=True)
+    (store / ".machine_since").touch()
+    os.utime(store / ".machine_since", (1_000_000_000, 1_000_000_000))
+    for key, status in (("fin", "done"), ("half", "partial")):
+        ck = store / "runs" / key / "checkpoints"
+        ck.mkdir(parents=True)
+        for step in (10, 20):
+            (ck / f"ckpt-{step:012d}.bin").write_bytes(b"c" * 100)
+        (store / "runs" / key / "status.json").write_text('{"status": "%s"}' % status)
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "formal_live"], cwd=repo, capture_output=True, text=True,
+                       env={**env, "CKPT": "1"}, timeout=60)
+    with tarfile.open(Path(env["OUT"]) / "logs.tar.gz") as t:
+        listed = t.extractfile("./ckpt.list").read().decode().split()
+    assert listed == ["runs/half/checkpoints/ckpt-000000000020.bin"], r.stdout + r.stderr
