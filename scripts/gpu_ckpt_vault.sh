@@ -19,7 +19,8 @@
 #
 # restore: the entry's parts are read back out of its commit (git cat-file), each checked against
 # its sha256 and together against tar, then written to gpu_ckpt/ (what scripts/gpu_take_in.sh
-# keeps) and, two parts a folder, to gpu_ckpt_a/, gpu_ckpt_b/, ... (git-ignored): each of those is
+# keeps) and, as many parts a folder as fit a call beside the tree (at most two), to gpu_ckpt_a/,
+# gpu_ckpt_b/, ... (git-ignored): each of those is
 # one call's carry, `mkdir -p /root/stage && cp gpu_ckpt_X/ckpt.part.* /root/stage/`, before the
 # stage's own call (scripts/gpu_call.sh reads /root/stage/ckpt.part.*). A clone without that
 # commit (a shallow one) is refused with the entry's commit named.
@@ -131,13 +132,20 @@ for p in e["parts"]:
     [ "$(stat -c %s "$tmp/$part")" = "$bytes" ] || die "$path/$part in $commit: its size is not the manifest's"
   done < <(tail -n +2 <<< "$plan")
   cat "$tmp"/ckpt.part.* | tar -tf - > /dev/null 2>&1 || die "the parts in $commit do not make one tar"
-  # all checked: replace gpu_ckpt/ and lay out the carries, two parts a folder
+  # all checked: replace gpu_ckpt/ and lay out the carries, as many parts a folder as fit beside the
+  # tree in one call (63 MiB, scripts/paper_gpu_day.sh): two while the tree was under ~35 MB, one
+  # since (37.3 MB on 2026-12-21); PER_CALL=N sets it
+  tree=$( { git ls-files -co --exclude-standard -z | xargs -0 -r stat -L -c %s 2>/dev/null || true; } | awk '{s+=$1} END {print s+0}')
+  big=$(stat -c %s "$tmp"/ckpt.part.* | sort -n | tail -1)
+  per=${PER_CALL:-$(( (63 * 1048576 - tree) / big ))}
+  [ "$per" -ge 1 ] || die "the tree ($tree bytes) leaves no room for a $big-byte checkpoint part in a call's 63 MiB"
+  [ "$per" -le 2 ] || per=2
   rm -rf "$SRC" "$SRC"_[a-z]
   mkdir -p "$SRC"
   cp "$tmp"/ckpt.part.* "$SRC/"
   i=0
   for f in "$tmp"/ckpt.part.*; do
-    d="${SRC}_$(printf "\\x$(printf %x $((97 + i / 2)))")"
+    d="${SRC}_$(printf "\\x$(printf %x $((97 + i / per)))")"
     mkdir -p "$d" && mv "$f" "$d/"
     i=$((i + 1))
   done

@@ -101,6 +101,20 @@ def test_keep_then_restore_in_a_fresh_clone(repo, tmp_path):
     assert 'carry ["gpu_ckpt_a"]' in r.stdout
     assert _git(clone, "status", "--porcelain") == ""  # restored parts are git-ignored
 
+    # a tree that leaves room for one part a call (63 MiB): one part a carry folder
+    tree = sum((clone / f).stat().st_size for f in _git(clone, "ls-files").split())
+    big = max(len(b) for b in parts.values())
+    with open(clone / "big.bin", "wb") as f:  # untracked, not ignored: it travels with every call
+        f.truncate(63 * 1048576 - tree - big - big // 2)
+    r = _run(clone, "restore")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in clone.glob("gpu_ckpt_*")) == [f"gpu_ckpt_{c}" for c in "abcde"]
+    with open(clone / "big.bin", "wb") as f:  # no room at all: refused, the layout kept
+        f.truncate(63 * 1048576 - tree)
+    r = _run(clone, "restore")
+    assert r.returncode == 2 and "leaves no room for a" in r.stderr and (clone / "gpu_ckpt_e").is_dir()
+    (clone / "big.bin").unlink()
+
     # a second kept call supersedes the first for restore; the first can still be named
     newer = _parts(3)
     _take_in(repo, newer, "call14")
