@@ -102,6 +102,6 @@ n=3; for d in ${stages:-.stage0 .stage1 .stage2}; do
 done
 cat <<TXT
   $n. carry ["gpu_store", "gpu_code"], timeout_s 600
-     SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=540 bash scripts/gpu_call.sh STAGE[,STAGE]
+     SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=510 GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
 then after each call: KEEP=$STORE bash scripts/gpu_take_in.sh FILES_AT $parent CALL_NAME
 TXT
