@@ -190,6 +190,9 @@ def report_main(argv: Sequence[str], from_spec: Callable[..., Any] | None = None
     ap.add_argument("--seed", type=int, default=0, help="random seed of the bootstrap and permutation tests (default 0)")
     ap.add_argument("--n-boot", type=int, default=10_000, help="bootstrap resamples (default 10000)")
     ap.add_argument("--force", action="store_true", help="rebuild every figure and table")
+    ap.add_argument("--formal", metavar="STAGE", default="formal",
+                    help="the formal-kind stage to present as the formal study (paired.json, Fig. 6, Table 5); "
+                         "the others, the one named formal included, get sections of their own (default: formal)")
     a = ap.parse_args(list(argv))
     chosen = [x for x in (a.spec, a.experiment, a.tables) if x]
     if len(chosen) != 1:
@@ -203,7 +206,7 @@ def report_main(argv: Sequence[str], from_spec: Callable[..., Any] | None = None
     if from_spec is None and not a.tables:
         ap.error("a study report from a spec or an experiment reads the run store: run `sdo-report` "
                  "(python -m sdo.orchestrate.report_cli), or give --tables DIR")
-    kw = dict(seed=a.seed, n_boot=a.n_boot, force=a.force)
+    kw = dict(seed=a.seed, n_boot=a.n_boot, force=a.force, formal_stage=a.formal)
     where = a.tables or a.spec or a.experiment
     try:
         if a.tables:

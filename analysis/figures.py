@@ -322,9 +322,10 @@ def paired_wide(runs: pd.DataFrame, metric: str, baseline: str = "baseline", tre
     return wide[[baseline, treatment]].dropna().sort_index()
 
 
-def fig_paired(runs: pd.DataFrame, *, baseline: str = "baseline", treatment: str = "sdo") -> Figure:
+def fig_paired(runs: pd.DataFrame, *, baseline: str = "baseline", treatment: str = "sdo",
+               stage: str | None = None) -> Figure:
     """Fig. 6: paired formal results, (a) deterministic return (b) episode length; a line per seed,
-    diamonds for the condition means."""
+    diamonds for the condition means (``stage``: named in the title, for a stage other than formal)."""
     panels = [("eval_return", "deterministic MimicReward return", "(a) return"),
               ("eval_episode_length", "episode length (steps)", "(b) episode length")]
     panels = [p for p in panels if p[0] in runs.columns]
@@ -345,7 +346,7 @@ def fig_paired(runs: pd.DataFrame, *, baseline: str = "baseline", treatment: str
         _paired_panel(ax, wide, baseline, treatment, ylabel, f"{title} — {len(wide)} paired seeds")
     if not drawn:
         raise ValueError(f"Fig. 6 (formal runs): no seed has both {baseline} and {treatment} results")
-    fig.suptitle("Fig. 6  Paired formal results")
+    fig.suptitle("Fig. 6  Paired formal results" + (f" ({stage})" if stage else ""))
     return fig
 
 

@@ -145,13 +145,15 @@ def _paired_line(rows: pd.DataFrame, stage: str, source: Mapping[str, Any] | Non
 
 
 def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
-                   paired_stages: Mapping[str, Mapping[str, Any]] | None = None) -> Headline:
+                   paired_stages: Mapping[str, Mapping[str, Any]] | None = None, *,
+                   formal_stage: str | None = None) -> Headline:
     """The headline of a study from its tables (``paired``: the report's ``paired.json``, when built,
     so that the page and the headline quote the same numbers; ``paired_stages``: per stage name, the
     ``paired_<stage>.json`` of each further formal-kind stage).
 
     The paired result line is that of the stage named ``formal`` where there is one, else of the first
-    formal-kind stage (:func:`formal_stages`); every further formal-kind stage gets a line of its own
+    formal-kind stage (:func:`formal_stages`), or of ``formal_stage`` where given (the report's
+    ``--formal``); every further formal-kind stage gets a line of its own
     (``paired result (<stage>, ...)``). Stages are never pooled."""
     lines: list[str] = [f"{study}: what this run found"]
     per_stage: dict[str, list[str]] = {}
@@ -177,6 +179,8 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
         runs = runs.assign(kind=_kinds(runs), stage=runs["stage"].astype(str))
 
     # ---- the paired formal result: the stage named formal (else the first formal-kind one), then the others
+    if formal_stage is not None and formal_stage in fstages:
+        fstages = [formal_stage] + [x for x in fstages if x != formal_stage]
     fstage = fstages[0] if fstages else "formal"
     paired_stages = dict(paired_stages or {})
 

@@ -348,8 +348,13 @@ def _load_manifest(path: Path) -> dict:
 # ---------------------------------------------------------------------------------------- builder
 def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
                  provenance: Mapping[str, Any] | None = None, n_boot: int = 10_000, seed: int = 0,
-                 alpha: float = 0.05, force: bool = False) -> ReportResult:
+                 alpha: float = 0.05, force: bool = False, formal_stage: str = "formal") -> ReportResult:
     """Write the study report into ``out_dir`` and return what was built, skipped and missing.
+
+    ``formal_stage`` is the formal-kind stage the report presents as the formal study (``paired.json``,
+    Fig. 6, Table 5; default the stage named ``formal``); every other formal-kind stage, the one named
+    ``formal`` included, gets a section of its own. A name that is no formal-kind stage of the tables
+    raises ValueError.
 
     The report is built in a hidden sibling folder (``.<name>.building-<pid>``, seeded with a copy of
     the current report so that up-to-date figures are not redrawn) and moved into place only when the
@@ -367,7 +372,7 @@ def build_report(tables: StudyTables, out_dir: str | os.PathLike, *, study: str,
         staging.mkdir()
     try:
         res = _build_into(tables, staging, study=study, provenance=provenance, n_boot=n_boot, seed=seed,
-                          alpha=alpha, force=force)
+                          alpha=alpha, force=force, formal_stage=formal_stage)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -408,10 +413,16 @@ def _swap_in(src: Path, dst: Path) -> None:
 
 
 def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mapping[str, Any] | None,
-                n_boot: int, seed: int, alpha: float, force: bool) -> ReportResult:
+                n_boot: int, seed: int, alpha: float, force: bool, formal_stage: str = "formal") -> ReportResult:
     out.mkdir(parents=True, exist_ok=True)
     missing: list[str] = []
     provenance = dict(provenance or {})
+    if formal_stage != "formal":
+        known = formal_stages(tables.runs, tables.stages)
+        if formal_stage not in known:
+            raise ValueError(f"--formal {formal_stage}: not a formal-kind stage of this study "
+                             f"(formal-kind stages: {', '.join(known) or 'none'})")
+        provenance["formal_stage"] = formal_stage
     runs = _normalise_runs(tables.runs)
     if tables.runs is None or len(tables.runs) == 0:
         missing.append("runs: the store has no runs")
@@ -426,10 +437,15 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
     artifacts += _table_forecast_baselines(tables, missing)
     artifacts += _table_prior_sanity(tables, missing)
     artifacts += _fig5_diagnostic(runs, curves, missing, tables.stages)
-    # the stage named formal, then every further formal-kind stage on its own (never pooled with it)
-    others = [s_ for s_ in formal_stages(runs, tables.stages) if s_ != "formal"]
-    formal_artifacts, paired = _formal(runs[~runs["stage"].astype(str).isin(others)], missing, n_boot=n_boot,
-                                       seed=seed, alpha=alpha)
+    # the formal study (the stage named formal, or formal_stage), then every further formal-kind stage on
+    # its own (never pooled with it)
+    others = [s_ for s_ in formal_stages(runs, tables.stages) if s_ != formal_stage]
+    if formal_stage == "formal":
+        formal_rows = runs[~runs["stage"].astype(str).isin(others)]
+    else:
+        formal_rows = runs[runs["stage"].astype(str) == formal_stage]
+    formal_artifacts, paired = _formal(formal_rows, missing, n_boot=n_boot, seed=seed, alpha=alpha,
+                                       stage=formal_stage)
     artifacts += formal_artifacts
     T.atomic_write_text(out / "paired.json", _dump_json(paired))
     sections = _formal_sections(runs, others, missing, n_boot=n_boot, seed=seed, alpha=alpha)
@@ -445,7 +461,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
 
 
     paired_stages = {sec.stage: sec.paired for sec in sections}
-    head = build_headline(tables, study, paired, paired_stages)
+    head = build_headline(tables, study, paired, paired_stages, formal_stage=formal_stage)
     T.atomic_write_text(out / "headline.txt", head.text())
     if tables.stages is not None and len(tables.stages):
         T.atomic_write_text(out / "stages.csv", tables.stages.to_csv(index=False))
@@ -633,29 +649,34 @@ def _fig5_diagnostic(runs: pd.DataFrame, curves: pd.DataFrame | None, missing: l
 
 
 def _formal(runs: pd.DataFrame, missing: list[str], *, n_boot: int, seed: int,
-            alpha: float) -> tuple[list[_Artifact], dict]:
+            alpha: float, stage: str = "formal") -> tuple[list[_Artifact], dict]:
     """The formal study: Fig. 6, Table 5 per metric of the family, and the paired statistics
-    (``paired.json``: ``available`` False with a reason where there are no pairs)."""
-    formal = _check_stage(runs, "formal", missing)
+    (``paired.json``: ``available`` False with a reason where there are no pairs). ``stage`` names the
+    formal study in the page's titles and in ``missing`` (``runs`` hold only its rows unless it is the
+    stage named ``formal``)."""
+    formal = _check_stage(runs, "formal", missing) if stage == "formal" else _check_rows(runs, stage, missing)
     artifacts: list[_Artifact] = []
     paired: dict | None = None
     if not formal.empty:
         formal_in = _paired_input(formal)
-        _note_unpaired(formal_in, missing)
+        _note_unpaired(formal_in, missing, stage)
         if set(formal_in.loc[formal_in["condition"] == "baseline", "seed"]) \
                 & set(formal_in.loc[formal_in["condition"] == "sdo", "seed"]):
             artifacts.append(_figure_artifact(
-                "fig6_paired", "Fig. 6 — paired formal results",
+                "fig6_paired", "Fig. 6 — paired formal results" + ("" if stage == "formal" else f" ({stage})"),
                 "(a) deterministic MimicReward return with the SDO bonus disabled, (b) episode length; a line "
                 "joins the two runs of each seed, diamonds show condition means.",
-                (formal_in,), lambda: F.fig_paired(formal_in)))
-        tabs, family = _paired_tables(formal_in, "formal", "table5", "Table 5", missing)
+                (formal_in,), lambda: F.fig_paired(formal_in, stage=None if stage == "formal" else stage)))
+        tabs, family = _paired_tables(formal_in, stage, "table5", "Table 5" + ("" if stage == "formal" else f" ({stage})"),
+                                      missing)
         artifacts += tabs
         paired = _family_stats(family, n_boot=n_boot, seed=seed, alpha=alpha)
     if paired is None:
-        paired = {"available": False, "reason": "no formal baseline/sdo pairs (see missing)"}
+        paired = {"available": False, "reason": f"no {stage} baseline/sdo pairs (see missing)"}
     else:
         paired["available"] = True
+    if stage != "formal":
+        paired["stage"] = stage
     return artifacts, paired
 
 
@@ -756,7 +777,7 @@ def _formal_sections(runs: pd.DataFrame, stages: Sequence[str], missing: list[st
     """One section per further formal-kind stage: Table 5 per metric, the family comparison (Holm and BH)
     and the power of its paired t test."""
     out: list[_Section] = []
-    taken = {"formal"}
+    taken = {"paired"}  # fig6_paired is the formal study's figure
     for stage in stages:
         slug = _slug(stage)
         if slug in taken:
@@ -772,6 +793,13 @@ def _formal_sections(runs: pd.DataFrame, stages: Sequence[str], missing: list[st
             _note_unpaired(stage_in, missing, stage)
             sec.artifacts, family = _paired_tables(stage_in, stage, f"table5_{slug}", f"Table 5 ({stage})",
                                                    missing)
+            if set(stage_in.loc[stage_in["condition"] == "baseline", "seed"]) \
+                    & set(stage_in.loc[stage_in["condition"] == "sdo", "seed"]):
+                sec.artifacts.insert(0, _figure_artifact(
+                    f"fig6_{slug}", f"Fig. 6 ({stage}) — paired results",
+                    "(a) deterministic MimicReward return with the SDO bonus disabled, (b) episode length; a "
+                    "line joins the two runs of each seed, diamonds show condition means.",
+                    (stage_in,), lambda d=stage_in, st=stage: F.fig_paired(d, stage=st)))
             paired = _family_stats(family, n_boot=n_boot, seed=seed, alpha=alpha)
         if paired is None:
             sec.paired = {"stage": stage, "available": False,

@@ -120,7 +120,9 @@ def test_formal_unchanged_by_the_powered_stage(reports):
     mb = json.loads((b / "manifest.json").read_text())["artifacts"]
     for k in ("fig6_paired", "table5_return", "table5_episode_length"):
         assert ma[k]["inputs_sha256"] == mb[k]["inputs_sha256"]
-    assert set(mb) - set(ma) == {"table5_powered_return", "table5_powered_episode_length", "table_power_powered"}
+    assert set(mb) - set(ma) == {"fig6_powered", "table5_powered_return", "table5_powered_episode_length",
+                                 "table_power_powered"}
+    assert (b / "figures" / "fig6_powered.png").is_file() and (b / "figures" / "fig6_powered.pdf").is_file()
     assert not list(a.glob("paired_*.json")) and without.paired_stages == {}
     for t in ("table5_powered_return", "table5_powered_episode_length", "table_power_powered"):
         assert (b / "tables" / f"{t}.csv").is_file() and (b / "tables" / f"{t}.md").is_file()
@@ -249,3 +251,47 @@ def test_headline_of_a_study_with_no_control_run_evaluated_yet():
     got = [ln for ln in h.lines if ln.startswith("paired result")]
     assert got == ["paired result: not available (no finished baseline/sdo pair in the formal stage)",
                    "paired result (powered): not available (no finished baseline/sdo pair in the powered stage)"]
+
+
+def test_formal_stage_option_presents_another_stage_as_the_formal_study(tmp_path):
+    """``--formal STAGE`` (issue 19: formal_live is the study at the paper's budget, `formal` stays on hold):
+    paired.json, Fig. 6 and Table 5 are that stage's; the stage named formal gets a section of its own."""
+    base = StudyTables(runs=synth_tables(0, n_formal=3).runs)
+    pw = powered_rows()
+    tables = with_powered(base, pw)
+    res = build_report(tables, tmp_path / "r", study="demo", provenance={}, n_boot=NB, formal_stage="powered")
+    out = res.out_dir
+    p = json.loads((out / "paired.json").read_text())
+    assert p["available"] and p["stage"] == "powered" and p["comparisons"]["return"]["n"] == N_POWERED
+    assert p["comparisons"]["return"]["mean_diff"] == pytest.approx(_diff(pw, "eval_return").mean())
+    f = json.loads((out / "paired_formal.json").read_text())
+    assert f["available"] and f["stage"] == "formal" and f["comparisons"]["return"]["n"] == 3
+    assert not (out / "paired_powered.json").exists()
+    assert len(pd.read_csv(out / "tables" / "table5_return.csv")) == N_POWERED + 1
+    assert len(pd.read_csv(out / "tables" / "table5_formal_return.csv")) == 3 + 1
+    assert (out / "figures" / "fig6_paired.png").is_file() and (out / "figures" / "fig6_formal.png").is_file()
+    assert json.loads((out / "provenance.json").read_text())["formal_stage"] == "powered"
+    got = [ln for ln in res.headline.lines if ln.startswith("paired result")]
+    assert got[0].startswith(f"paired result (powered, sdo - baseline, eval return, {N_POWERED} seeds)")
+    assert got[1].startswith("paired result (formal, sdo - baseline, eval return, 3 seeds)")
+    assert "Fig. 6 — paired formal results (powered)" in (out / "index.html").read_text()
+    with pytest.raises(ValueError, match="--formal diagnostic: not a formal-kind stage"):
+        build_report(tables, tmp_path / "bad", study="demo", provenance={}, n_boot=NB, formal_stage="diagnostic")
+    assert not (tmp_path / "bad").exists()
+
+
+def test_formal_stage_option_on_the_command_line(tmp_path, capsys):
+    from analysis import cli
+
+    d = tmp_path / "tables"
+    d.mkdir()
+    with_powered(StudyTables(runs=synth_tables(0, n_formal=3).runs), powered_rows()).runs.to_csv(
+        d / "runs.csv", index=False)
+    assert cli.main(["--tables", str(d), "--out", str(tmp_path / "ok"), "--n-boot", str(NB),
+                     "--formal", "powered"]) == 0
+    assert json.loads((tmp_path / "ok" / "paired.json").read_text())["stage"] == "powered"
+    capsys.readouterr()
+    assert cli.main(["--tables", str(d), "--out", str(tmp_path / "no"), "--formal", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--formal nope: not a formal-kind stage of this study" in err[0]
+    assert not (tmp_path / "no").exists()
