@@ -62,6 +62,9 @@ def _stage_line(row: Mapping[str, Any]) -> str:
     wall = _num(row.get("wall_s"))
     if wall is not None:
         s += f", {wall:.0f} s"
+    logged, planned = _num(row.get("logged_steps")), _num(row.get("planned_steps"))
+    if logged and planned:
+        s += f", {100 * logged / planned:.0f} % of the unfinished runs' env-steps logged"
     s += ")"
     if row.get("locked"):
         s += f", locked {row['locked']}"

@@ -98,20 +98,43 @@ def _settings(plan, store: RunStore | None = None) -> dict | None:
     return None
 
 
+def _logged_steps(sp, store: RunStore) -> tuple[float, float]:
+    """(env-steps logged, env-steps planned) over a stage's unfinished runs, from each run's
+    ``progress.json``: how far their training got, also where its checkpoints are not in this store
+    (a GPU study keeps them elsewhere between working days, and such a run plans as ``todo``)."""
+    done = total = 0.0
+    for r in sp.runs:
+        if r.status == "done" or not r.key:
+            continue
+        try:
+            pr = store.run(r.key).progress() or {}
+        except Exception:  # noqa: BLE001 - an unreadable progress file only leaves the figure out
+            continue
+        d, t = pr.get("done"), pr.get("total")
+        if (pr.get("info") or {}).get("unit") != "env-steps" or not isinstance(d, (int, float)) \
+                or not isinstance(t, (int, float)) or t <= 0:
+            continue
+        done, total = done + min(float(d), float(t)), total + float(t)
+    return done, total
+
+
 def stage_rows(plan, store: RunStore) -> list[dict]:
-    """One row per stage: what finished, the locked values, and the stage's wall time (from the first
-    run's start to the last run's end, as the store recorded them)."""
+    """One row per stage: what finished, the locked values, the stage's wall time (from the first
+    run's start to the last run's end, as the store recorded them) and, for its unfinished runs, the
+    env-steps their training logged against those planned (``logged_steps`` / ``planned_steps``)."""
     out = []
     for sp in plan.stages.values():
         c: dict[str, int] = {}
         for r in sp.runs:
             c[r.status] = c.get(r.status, 0) + 1
+        logged, planned = _logged_steps(sp, store)
         t0, t1 = stage_window(sp, store)
         locked = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
                            for k, v in sorted((sp.lock or {}).get("locked", {}).items()))
         out.append({"stage": sp.name, "kind": sp.kind, "status": sp.status, "runs": len(sp.runs),
                     "done": c.get("done", 0), "failed": c.get("failed", 0), "locked": locked,
-                    "wall_s": round(t1 - t0, 1) if t0 is not None and t1 is not None else None})
+                    "wall_s": round(t1 - t0, 1) if t0 is not None and t1 is not None else None,
+                    "logged_steps": logged if planned else None, "planned_steps": planned if planned else None})
     return out
 
 

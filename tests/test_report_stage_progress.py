@@ -1,0 +1,37 @@
+"""The report's stage rows say how far a stage's unfinished runs trained (issue 19: a 300M-step stage
+spans working days with its checkpoints kept outside the committed store, where its runs plan as todo)."""
+from types import SimpleNamespace as NS
+
+from analysis.headline import _stage_line
+from sdo.orchestrate.report_source import stage_rows
+from sdo.orchestrate.store import RunStore
+
+
+def _run(key, status):
+    return NS(key=key, status=status)
+
+
+def test_stage_rows_report_the_env_steps_unfinished_runs_logged(tmp_path):
+    store = RunStore(tmp_path / "runs")
+    for key, done in (("aaaa", 40.0), ("bbbb", 20.0)):
+        rd = store.run(key)
+        rd.set_status("partial", reason="interrupted")
+        rd.write_progress(done, 100.0, {"phase": "training", "unit": "env-steps"})
+    fin = store.run("cccc")
+    fin.set_status("done")
+    fin.write_progress(100.0, 100.0, {"phase": "training", "unit": "env-steps"})  # finished: not counted
+    odd = store.run("dddd")
+    odd.set_status("partial")
+    odd.write_progress(3.0, 5.0, {"phase": "compiling", "unit": "updates"})  # not env-steps: not counted
+    sp = NS(name="formal_live", kind="formal", status="todo", lock=None,
+            runs=[_run("aaaa", "todo"), _run("bbbb", "todo"), _run("cccc", "done"), _run("dddd", "todo"),
+                  _run(None, "waiting")])
+    other = NS(name="diagnostic", kind="diagnostic", status="todo", lock=None, runs=[_run("eeee", "todo")])
+    rows = stage_rows(NS(stages={"formal_live": sp, "diagnostic": other}), store)
+    assert (rows[0]["logged_steps"], rows[0]["planned_steps"]) == (60.0, 200.0)
+    assert rows[0]["done"] == 1 and rows[0]["runs"] == 5
+    assert rows[1]["logged_steps"] is None and rows[1]["planned_steps"] is None  # no progress recorded
+    line = _stage_line(rows[0])
+    assert line.startswith("formal_live todo (1/5 runs, ") and \
+        line.endswith(", 30 % of the unfinished runs' env-steps logged)"), line
+    assert _stage_line(rows[1]) == "diagnostic todo (0/1 runs)"
