@@ -109,6 +109,8 @@ def main(argv=None) -> dict:
                     help="SDOConfig fields of the env (default: Eq. 23's values)")
     ap.add_argument("--action-std", type=float, default=0.2,
                     help="also run zero torque and the PD tracker with this Gaussian action noise (Table 4's 0.2)")
+    ap.add_argument("--checkpoint-std", default="", metavar="STD[,STD]",
+                    help="also sample each --checkpoint's policy with these action stds (besides its training std)")
     ap.add_argument("--episode-steps", type=int, default=1000, help="EnvConfig.episode_steps (the studies': 1000)")
     ap.add_argument("--scale-floor-qd", type=float, default=None, metavar="F",
                     help="raise the calibration's velocity scales s_qd (Eq. 16) to at least F rad/s, in the env "
@@ -117,6 +119,14 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
     taus = [float(t) for t in a.tau.split(",")]
+    try:
+        extra_std = [float(x) for x in a.checkpoint_std.split(",") if x.strip()]
+    except ValueError:
+        print(f"error: --checkpoint-std: {a.checkpoint_std!r} is not a comma-separated list of numbers", file=sys.stderr)
+        raise SystemExit(2)
+    if any(not (math.isfinite(x) and x > 0) for x in extra_std):
+        print(f"error: --checkpoint-std: {a.checkpoint_std!r}: every std must be a finite number > 0", file=sys.stderr)
+        raise SystemExit(2)
     cal = a.calibration
     if a.scale_floor_qd is not None and not (math.isfinite(a.scale_floor_qd) and a.scale_floor_qd >= 0):
         print(f"error: --scale-floor-qd: {a.scale_floor_qd!r} is not a finite number >= 0", file=sys.stderr)
@@ -266,8 +276,9 @@ def main(argv=None) -> dict:
 
         meta = json.loads((run_dir / "config.json").read_text())
         base = f"{meta.get('condition', run_dir.name)} seed {meta.get('seed')} at update {step}"
-        for sd in (0.0, ppo.action_std):
-            label = base if sd == 0 else f"{base}, sampled (std {sd:g}, as in training)"
+        for sd in (0.0, ppo.action_std, *extra_std):
+            label = base if sd == 0 else (f"{base}, sampled (std {sd:g}, as in training)" if sd == ppo.action_std
+                                          else f"{base}, sampled (std {sd:g})")
             rows.append(summarize(label, **rollout(policy, sd), taus=taus, tau_run=sdo_cfg.tau_distance,
                                   dof_names=dof_names))
             rows[-1]["run"] = run_dir.name
