@@ -65,6 +65,15 @@ def test_bad_scale_floor_is_refused(tmp_path, capsys, floor):
     assert "--scale-floor-qd" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("stds", ["0.05,x", "0", "-0.1", "nan", "0.05,inf"])
+def test_bad_checkpoint_std_is_refused(tmp_path, capsys, stds):
+    with pytest.raises(SystemExit) as e:
+        probe.main(["--calibration", str(tmp_path), "--checkpoint-std", stds])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--checkpoint-std" in err and len(err.strip().splitlines()) == 1
+
+
 def test_task_alignment_fields():
     # three envs: env 0 tracks well (small d, high mimic), env 2 badly; env 1 has no kept step
     d_pos = np.array([0.1, 0.2, 3.0, 4.0, 5.0])
