@@ -56,22 +56,14 @@ def test_velocity_shares_name_the_noisy_joints():
     assert row["d_vel_share_by_velocity"] == {"neck_x": pytest.approx(0.75), "elbow": pytest.approx(0.25)}
 
 
-@pytest.mark.parametrize("floor", ["-1", "nan", "inf"])
-def test_bad_scale_floor_is_refused(tmp_path, capsys, floor):
+@pytest.mark.parametrize("flag,value", [("--scale-floor-qd", v) for v in ("-1", "nan", "inf")]
+                         + [("--checkpoint-std", v) for v in ("0.05,x", "0", "-0.1", "nan", "0.05,inf")])
+def test_bad_option_values_are_refused(tmp_path, capsys, flag, value):
     with pytest.raises(SystemExit) as e:
-        probe.main(["--calibration", str(tmp_path), "--scale-floor-qd", floor])
+        probe.main(["--calibration", str(tmp_path), flag, value])
     assert e.value.code == 2
     err = capsys.readouterr().err
-    assert "--scale-floor-qd" in err and len(err.strip().splitlines()) == 1
-
-
-@pytest.mark.parametrize("stds", ["0.05,x", "0", "-0.1", "nan", "0.05,inf"])
-def test_bad_checkpoint_std_is_refused(tmp_path, capsys, stds):
-    with pytest.raises(SystemExit) as e:
-        probe.main(["--calibration", str(tmp_path), "--checkpoint-std", stds])
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    assert "--checkpoint-std" in err and len(err.strip().splitlines()) == 1
+    assert flag in err and len(err.strip().splitlines()) == 1
 
 
 def test_task_alignment_fields():
