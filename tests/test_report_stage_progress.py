@@ -26,12 +26,16 @@ def test_stage_rows_report_the_env_steps_unfinished_runs_logged(tmp_path):
     sp = NS(name="formal_live", kind="formal", status="todo", lock=None,
             runs=[_run("aaaa", "todo"), _run("bbbb", "todo"), _run("cccc", "done"), _run("dddd", "todo"),
                   _run(None, "waiting")])
+    for r in sp.runs:
+        r.config = {"ppo": {"total_timesteps": 100}}
+    sp.runs[3].config = {"ppo": {"total_timesteps": 50}}  # dddd logged no env-steps: 0 of its 50
     other = NS(name="diagnostic", kind="diagnostic", status="todo", lock=None, runs=[_run("eeee", "todo")])
     rows = stage_rows(NS(stages={"formal_live": sp, "diagnostic": other}), store)
-    assert (rows[0]["logged_steps"], rows[0]["planned_steps"]) == (60.0, 200.0)
+    # aaaa 40 + bbbb 20 of 100 each, dddd 0 of 50, the waiting run 0 of 100
+    assert (rows[0]["logged_steps"], rows[0]["planned_steps"]) == (60.0, 350.0)
     assert rows[0]["done"] == 1 and rows[0]["runs"] == 5
-    assert rows[1]["logged_steps"] is None and rows[1]["planned_steps"] is None  # no progress recorded
+    assert rows[1]["logged_steps"] is None and rows[1]["planned_steps"] is None  # nothing logged
     line = _stage_line(rows[0])
     assert line.startswith("formal_live todo (1/5 runs, ") and \
-        line.endswith(", 30 % of the unfinished runs' env-steps logged)"), line
+        line.endswith(", 17 % of the unfinished runs' env-steps logged)"), line
     assert _stage_line(rows[1]) == "diagnostic todo (0/1 runs)"

@@ -104,17 +104,23 @@ def _logged_steps(sp, store: RunStore) -> tuple[float, float]:
     (a GPU study keeps them elsewhere between working days, and such a run plans as ``todo``)."""
     done = total = 0.0
     for r in sp.runs:
-        if r.status == "done" or not r.key:
+        if r.status == "done":
             continue
         try:
-            pr = store.run(r.key).progress() or {}
-        except Exception:  # noqa: BLE001 - an unreadable progress file only leaves the figure out
-            continue
+            pr = (store.run(r.key).progress() if r.key else None) or {}
+        except Exception:  # noqa: BLE001 - an unreadable progress file counts as no progress
+            pr = {}
         d, t = pr.get("done"), pr.get("total")
-        if (pr.get("info") or {}).get("unit") != "env-steps" or not isinstance(d, (int, float)) \
-                or not isinstance(t, (int, float)) or t <= 0:
+        if (pr.get("info") or {}).get("unit") == "env-steps" and isinstance(d, (int, float)) \
+                and isinstance(t, (int, float)) and t > 0:
+            done, total = done + min(float(d), float(t)), total + float(t)
             continue
-        done, total = done + min(float(d), float(t)), total + float(t)
+        # no progress logged: nothing done of its planned env-steps (from its config, where it has one)
+        planned = ((getattr(r, "config", None) or {}).get("ppo") or {}).get("total_timesteps")
+        if isinstance(planned, (int, float)) and planned > 0:
+            total += float(planned)
+    if done == 0:
+        return 0.0, 0.0  # nothing logged: the stage's line says nothing of progress
     return done, total
 
 
