@@ -9,6 +9,18 @@
 #                                               $OUT/compile_cache.tar.gz and $OUT/compile_cache.sha256
 #   bash scripts/gpu_compile_cache.sh unpack    on a fresh lent machine, before the stage call, with
 #                                               gpu_cache/ (the two files) carried
+#   bash scripts/gpu_compile_cache.sh keep NAME here, with the two files in gpu_cache/: keeps them in the
+#                                               repository's history (as gpu_ckpt_vault.sh keeps
+#                                               checkpoints), named in reports/paper_gpu/cache_vault.json
+#   bash scripts/gpu_compile_cache.sh restore   here, in a later checkout: writes the newest kept cache
+#                                               back to gpu_cache/ (sha256 and size checked)
+#
+# keep makes two commits on the current branch with git's plumbing (neither the working tree nor the
+# index holds the archive): HEAD's tree plus vault/cache/compile_cache.tar.gz, then that commit's
+# parent's tree plus the manifest's new entry; the branch moves to the second in one atomic ref update
+# (refused if HEAD moved). So every call does not carry the cache (15 MB of a call's 64 MiB), while
+# every clone with the history can restore it. Each kept cache adds its size to the history for good:
+# keep one again only when the kernels change (a new warp-lang, mujoco or sdo/ physics code).
 #
 # Both caches are keyed by what they compiled: Warp's by each module's source hash and the GPU
 # architecture (sm_90 on both H100 and H200), JAX's by the program, the jax/XLA version and the
@@ -21,7 +33,9 @@ die() { echo "error: $*" >&2; exit 2; }
 WARP_CACHE=${WARP_CACHE_DIR:-$HOME/.cache/warp}
 JAX_CACHE=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
 SRC=${CACHE_SRC:-gpu_cache}
-MAX=${CACHE_MAX_BYTES:-15728640}  # one returned file (the device returns files of at most 16 MiB)
+MAX=${CACHE_MAX_BYTES:-15728640}
+MANIFEST=${CACHE_MANIFEST:-reports/paper_gpu/cache_vault.json}
+VAULT=vault/cache  # one returned file (the device returns files of at most 16 MiB)
 case "${1:-}" in
 pack)
   [ -n "${OUT:-}" ] && [ -d "$OUT" ] || die "\$OUT is not a folder (run this on the lent machine)"
@@ -48,5 +62,74 @@ unpack)
   tar -xzf "$f" -C / --skip-old-files || die "$f: extracting failed"
   echo "compile cache unpacked: $(tar -tzf "$f" | grep -vc '/$') files into $WARP_CACHE, $JAX_CACHE"
   ;;
-*) die "usage: gpu_compile_cache.sh pack | unpack" ;;
+keep)
+  name=${2:-}
+  [ -n "$name" ] || die "usage: gpu_compile_cache.sh keep NAME"
+  [[ "$name" =~ ^[A-Za-z0-9._-]+$ ]] || die "NAME '$name': only letters, digits, '.', '_' and '-'"
+  git rev-parse -q --verify HEAD > /dev/null 2>&1 || die "$PWD is not a git checkout with a commit"
+  f=$SRC/compile_cache.tar.gz
+  [ -f "$f" ] || die "$f: no such file (copy the two files pack returned into $SRC/)"
+  [ -f "$SRC/compile_cache.sha256" ] || die "$SRC/compile_cache.sha256: no such file"
+  (cd "$SRC" && sha256sum -c --quiet compile_cache.sha256 > /dev/null 2>&1) \
+    || die "$f: its sha256 is not the one in $SRC/compile_cache.sha256"
+  nfiles=$(tar -tzf "$f" 2>/dev/null | grep -vc '/$') || die "$f: not a readable tar.gz"
+  git diff --quiet HEAD -- "$MANIFEST" 2>/dev/null || die "$MANIFEST has uncommitted changes"
+  [ ! -e "$MANIFEST" ] || [ -n "$(git ls-tree --name-only HEAD -- "$MANIFEST")" ] \
+    || die "$MANIFEST is not committed (commit or move it first)"
+  [ -z "$(git ls-tree -r --name-only HEAD -- "$VAULT")" ] || die "$VAULT/ is in HEAD's tree (remove it first)"
+  sha=$(sha256sum "$f" | cut -d' ' -f1)
+  old=$(git rev-parse HEAD)
+  prev=$(git show "$old:$MANIFEST" 2>/dev/null || echo '{"kept": []}')
+  python3 -c 'import json,sys; m=json.loads(sys.argv[1]); sys.exit(3 if any(e["name"]==sys.argv[2] for e in m["kept"]) else 4 if any(e["sha256"]==sys.argv[3] for e in m["kept"]) else 0)' "$prev" "$name" "$sha"
+  case $? in 0) ;; 3) die "$MANIFEST: a cache named $name is kept already" ;;
+    4) die "$MANIFEST: this cache (sha256 ${sha:0:12}) is kept already" ;; *) die "$MANIFEST: not a cache manifest" ;; esac
+  idx=$(mktemp); man=$(mktemp)
+  trap 'rm -f "$idx" "$man"' EXIT
+  GIT_INDEX_FILE=$idx git read-tree "$old"
+  GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$(git hash-object -w "$f"),$VAULT/compile_cache.tar.gz"
+  c1=$(git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$old" \
+       -m "vault: compile cache $name (out of the tree again in the next commit)")
+  python3 -c '
+import json, sys, datetime
+prev, name, commit, path, sha, size, nfiles = sys.argv[1:8]
+m = json.loads(prev)
+m["kept"].append({"name": name, "commit": commit, "path": path, "sha256": sha, "bytes": int(size),
+                  "files": int(nfiles),
+                  "kept_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")})
+json.dump(m, sys.stdout, indent=1); sys.stdout.write("\n")
+' "$prev" "$name" "$c1" "$VAULT/compile_cache.tar.gz" "$sha" "$(stat -c %s "$f")" "$nfiles" > "$man" \
+    || die "$MANIFEST: the new entry could not be written"
+  GIT_INDEX_FILE=$idx git read-tree "$old"
+  GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$(git hash-object -w "$man"),$MANIFEST"
+  c2=$(git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$c1" \
+       -m "vault: $MANIFEST names compile cache $name, kept in ${c1:0:12}")
+  git update-ref -m "gpu_compile_cache keep $name" HEAD "$c2" "$old" || die "HEAD moved while keeping; nothing changed"
+  git reset -q -- "$MANIFEST"
+  mkdir -p "$(dirname "$MANIFEST")"
+  cp "$man" "$MANIFEST.tmp" && mv "$MANIFEST.tmp" "$MANIFEST"
+  echo "kept: compile cache $name, $(stat -c %s "$f") bytes ($nfiles files) in commit ${c1:0:12}; HEAD ${c2:0:12}"
+  ;;
+restore)
+  [ -f "$MANIFEST" ] || die "$MANIFEST: no such file (no compile cache was kept)"
+  read -r commit path sha size < <(python3 -c '
+import json, sys
+try:
+    e = json.load(open(sys.argv[1]))["kept"][-1]
+    print(e["commit"], e["path"], e["sha256"], e["bytes"])
+except (ValueError, KeyError, TypeError, IndexError) as err:
+    print(f"bad {err}")
+' "$MANIFEST") || true
+  [ -n "${sha:-}" ] && [ "$commit" != bad ] || die "$MANIFEST: not a cache manifest, or no entry"
+  git cat-file -e "$commit^{commit}" 2>/dev/null \
+    || die "$MANIFEST: commit $commit is not in this clone's history (a shallow clone? fetch it first)"
+  mkdir -p "$SRC"
+  tmp=$SRC/.compile_cache.tmp
+  git cat-file blob "$commit:$path" > "$tmp" 2>/dev/null || { rm -f "$tmp"; die "commit $commit has no $path"; }
+  [ "$(sha256sum "$tmp" | cut -d' ' -f1)" = "$sha" ] || { rm -f "$tmp"; die "$path in $commit: its sha256 is not the manifest's"; }
+  [ "$(stat -c %s "$tmp")" = "$size" ] || { rm -f "$tmp"; die "$path in $commit: its size is not the manifest's"; }
+  mv "$tmp" "$SRC/compile_cache.tar.gz"
+  (cd "$SRC" && sha256sum compile_cache.tar.gz > .sha.tmp && mv .sha.tmp compile_cache.sha256)
+  echo "restored: compile cache of $commit into $SRC/; carry [\"$SRC\"]  bash scripts/gpu_compile_cache.sh unpack"
+  ;;
+*) die "usage: gpu_compile_cache.sh pack | unpack | keep NAME | restore" ;;
 esac

@@ -83,7 +83,14 @@ if [ "${PREP_DEVICE:-1}" = 1 ]; then  # PREP_DEVICE=0: steps 1-3 only (the tests
     CHUNK_MB=$chunk ${STAGE_CMD:-../shared/device/stage.sh warp} > /dev/null  # STAGE_CMD: the tests' stand-in
   fi
   stages=$(ls -d .stage[0-9]* | sort -V)
-  for carry in .whl_a .whl_b $stages "gpu_store gpu_code"; do
+  # the newest compile cache kept in the history (scripts/gpu_compile_cache.sh keep), to gpu_cache/:
+  # the fresh machine's first stage call then loads its kernels instead of compiling them (~80 s)
+  cache=
+  if [ -f reports/paper_gpu/cache_vault.json ]; then
+    bash scripts/gpu_compile_cache.sh restore > /dev/null || exit 2
+    cache=gpu_cache
+  fi
+  for carry in .whl_a .whl_b $stages $cache "gpu_store gpu_code"; do
     # shellcheck disable=SC2086
     bytes=$(( tree + $(du -cb $carry | tail -1 | cut -f1) ))
     if [ "$bytes" -gt "$limit" ]; then
@@ -100,6 +107,9 @@ TXT
 n=3; for d in ${stages:-.stage0 .stage1 .stage2}; do
   printf '  %s. carry ["%s"]  mkdir -p /root/stage && cp %s/part.* /root/stage/\n' "$n" "$d" "$d"; n=$((n + 1))
 done
+if [ -n "${cache:-}" ]; then
+  printf '  %s. carry ["gpu_cache"]  bash scripts/gpu_compile_cache.sh unpack\n' "$n"; n=$((n + 1))
+fi
 cat <<TXT
   $n. carry ["gpu_store", "gpu_code"], timeout_s 600
      SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=510 GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]

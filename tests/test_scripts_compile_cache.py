@@ -115,3 +115,90 @@ def test_refusals_are_one_line_exit_2(tmp_path, cmd, msg):
     r = _run(cmd, tmp_path)
     assert r.returncode == 2
     assert msg in r.stderr and r.stderr.count("\n") == 1
+
+
+# keep / restore: the cache kept in a repository's history, restored in a clone
+
+GIT_ENV = {"PATH": "/usr/bin:/bin", "HOME": "/nonexistent", "GIT_CONFIG_NOSYSTEM": "1",
+           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.invalid",
+           "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@example.invalid"}
+
+
+def _git(repo: Path, *args: str) -> str:
+    return subprocess.run(["git", *args], cwd=repo, env=GIT_ENV, check=True, capture_output=True,
+                          text=True).stdout
+
+
+def _in_repo(repo: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(SCRIPT), *args], cwd=repo, env=GIT_ENV, capture_output=True,
+                          text=True, timeout=60)
+
+
+def _repo_with_pack(tmp: Path) -> Path:
+    """A checkout whose gpu_cache/ holds what `pack` returned on a (stand-in) machine."""
+    _caches(tmp)
+    assert _run("pack", tmp).returncode == 0
+    repo = tmp / "repo"
+    (repo / "reports").mkdir(parents=True)
+    (repo / "reports" / "README.md").write_text("results\n")
+    (repo / ".gitignore").write_text("/gpu_cache/\n")
+    _git(repo, "init", "-q", "-b", "main")
+    _git(repo, "add", "-A")
+    _git(repo, "commit", "-qm", "start")
+    _carry(tmp)
+    return repo
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_keep_then_restore_in_a_clone_gives_back_the_same_archive(tmp_path):
+    repo = _repo_with_pack(tmp_path)
+    packed = (repo / "gpu_cache" / "compile_cache.tar.gz").read_bytes()
+    before = _git(repo, "rev-parse", "HEAD").strip()
+    r = _in_repo(repo, "keep", "call17-20261222")
+    assert r.returncode == 0, r.stderr
+    commits = _git(repo, "rev-list", f"{before}..HEAD").split()
+    assert len(commits) == 2
+    # the archive is in the first commit only; HEAD's tree and the checkout never hold it
+    assert _git(repo, "ls-tree", "--name-only", f"{commits[1]}:vault/cache").split() == ["compile_cache.tar.gz"]
+    assert _git(repo, "ls-tree", "-r", "--name-only", "HEAD", "--", "vault") == ""
+    assert _git(repo, "status", "--porcelain") == ""
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", str(repo), str(clone)], env=GIT_ENV, check=True)
+    r = _in_repo(clone, "restore")
+    assert r.returncode == 0, r.stderr
+    assert (clone / "gpu_cache" / "compile_cache.tar.gz").read_bytes() == packed
+    subprocess.run(["sha256sum", "-c", "--quiet", "compile_cache.sha256"], cwd=clone / "gpu_cache", check=True)
+    assert _git(clone, "status", "--porcelain") == ""  # gpu_cache/ is git-ignored
+    # the same cache again, under another name or the same, is refused and nothing moves
+    head = _git(repo, "rev-parse", "HEAD")
+    for name in ("call17-20261222", "again"):
+        r = _in_repo(repo, "keep", name)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and "kept already" in r.stderr
+    assert _git(repo, "rev-parse", "HEAD") == head
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_restore_refuses_a_blob_unlike_the_manifest_and_writes_nothing(tmp_path):
+    repo = _repo_with_pack(tmp_path)
+    assert _in_repo(repo, "keep", "c1").returncode == 0
+    man = repo / "reports" / "paper_gpu" / "cache_vault.json"
+    text = man.read_text()
+    sha = text.split('"sha256": "')[1][:64]
+    man.write_text(text.replace(sha, "0" * 64))
+    shutil.rmtree(repo / "gpu_cache")
+    r = _in_repo(repo, "restore")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "sha256" in r.stderr
+    assert list((repo / "gpu_cache").iterdir()) == []
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_keep_refuses_a_changed_archive_and_makes_no_commit(tmp_path):
+    repo = _repo_with_pack(tmp_path)
+    f = repo / "gpu_cache" / "compile_cache.tar.gz"
+    f.write_bytes(f.read_bytes()[:-10])
+    head = _git(repo, "rev-parse", "HEAD")
+    r = _in_repo(repo, "keep", "c1")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "sha256" in r.stderr
+    assert _git(repo, "rev-parse", "HEAD") == head
+    r = _in_repo(repo, "restore")
+    assert r.returncode == 2 and "no compile cache was kept" in r.stderr
