@@ -180,3 +180,50 @@ def test_warp_is_staged_in_chunks_that_fit_beside_the_tree(tmp_path):
     r = subprocess.run([*day, str(tmp_path / "p3")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 2, r.stdout + r.stderr
     assert "leaves under 8 MiB a call for warp-lang's chunks" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_kept_compile_cache_is_restored_and_gets_its_own_carry_call(tmp_path):
+    """A compile cache kept in the history (gpu_compile_cache.sh keep) comes back to gpu_cache/ and the
+    day prints its carry call (unpack) before the stage's; a cache whose blob is not the manifest's
+    stops the day with one line."""
+    repo = _checkout(tmp_path)
+    shutil.copy(ROOT / "scripts" / "gpu_compile_cache.sh", repo / "scripts")
+    _pinned_code(repo / "gpu_code")
+    (repo / ".gitignore").write_text(".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\ngpu_cache/\n")
+    _wheels(repo / ".whl")
+    _staged(repo)
+    (tmp_path / "stage.sh").write_text(FAKE_STAGE)
+    genv = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "GIT_CONFIG_NOSYSTEM": "1",
+            "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.invalid",
+            "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@example.invalid"}
+    subprocess.run(["git", "init", "-q"], cwd=repo, check=True, env=genv)
+    subprocess.run(["git", "add", "-A"], cwd=repo, check=True, env=genv)
+    subprocess.run(["git", "commit", "-qm", "start"], cwd=repo, check=True, env=genv)
+    cache = repo / "gpu_cache"
+    cache.mkdir()
+    with tarfile.open(cache / "compile_cache.tar.gz", "w:gz") as t:
+        info = tarfile.TarInfo("tmp/jaxcache/jit_train-cache")
+        info.size = 4
+        t.addfile(info, io.BytesIO(b"xla!"))
+    subprocess.run("sha256sum compile_cache.tar.gz > compile_cache.sha256", shell=True, cwd=cache, check=True)
+    kept = subprocess.run(["bash", "scripts/gpu_compile_cache.sh", "keep", "c1"], cwd=repo, env=genv,
+                          capture_output=True, text=True, timeout=60)
+    assert kept.returncode == 0, kept.stderr
+    packed = (cache / "compile_cache.tar.gz").read_bytes()
+    shutil.rmtree(cache)
+    env = {**os.environ, **{k: v for k, v in genv.items() if k.startswith("GIT_")},
+           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "STAGE_CMD": f"bash {tmp_path / 'stage.sh'}"}
+    day = ["bash", str(repo / "scripts" / "paper_gpu_day.sh")]
+    ok = subprocess.run([*day, str(tmp_path / "p1")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert (cache / "compile_cache.tar.gz").read_bytes() == packed
+    assert '6. carry ["gpu_cache"]  bash scripts/gpu_compile_cache.sh unpack' in ok.stdout, ok.stdout
+    assert '7. carry ["gpu_store", "gpu_code"]' in ok.stdout
+    man = repo / "reports" / "paper_gpu" / "cache_vault.json"
+    m = json.loads(man.read_text())
+    m["kept"][-1]["sha256"] = "0" * 64
+    man.write_text(json.dumps(m))
+    r = subprocess.run([*day, str(tmp_path / "p2")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.strip().count("\n") == 0 and "sha256 is not the manifest's" in r.stderr, r.stderr
