@@ -10,8 +10,12 @@
 # 4. gpu_code/ (the study's pinned sdo/: reports/paper_gpu/sdo-<commit>.tar.gz, committed, made by
 #    scripts/study_code.sh), the wheels (.whl) and warp-lang
 #    staged in 28 MiB chunks (.stage0 .stage1 .stage2), unless they are there already.
-# It prints the day's device calls at the end. PREP_DEVICE=0 leaves out the wheels and warp (step 4's
-# last two parts).
+# 5. the newest compile cache kept in the history (scripts/gpu_compile_cache.sh keep), to gpu_cache/;
+# 6. RESUME=1: the newest checkpoint set kept in the history (scripts/gpu_ckpt_vault.sh), to
+#    gpu_ckpt_a/, gpu_ckpt_b/, ..., for a stage too long for one day.
+# It prints the day's device calls at the end, in order, each with its carry and command (the first
+# also takes the smallest checkpoint folder and warp chunk where they fit). PREP_DEVICE=0 leaves out
+# the wheels and warp (step 4's last two parts).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 parent=${1:-/tmp/paper}
@@ -99,19 +103,49 @@ if [ "${PREP_DEVICE:-1}" = 1 ]; then  # PREP_DEVICE=0: steps 1-3 only (the tests
   done
 fi
 echo "ready: $(ls "$parent/runs" | wc -l) runs in $parent/runs; gpu_store/store.tar.gz $(du -h gpu_store/store.tar.gz | cut -f1); $code"
-cat <<TXT
-device calls, back to back on one warm machine:
-  1. carry [".whl_a"]   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl_a/*.whl && nvidia-smi --query-gpu=name --format=csv,noheader
-  2. carry [".whl_b"]   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site_b .whl_b/*.whl && cp -a /tmp/site_b/. /tmp/site/ && PYTHONPATH=/tmp/site python3 -c "import mujoco, mujoco.mjx, pydantic, yaml"
-TXT
+# RESUME=1: a stage too long for one day goes on from the checkpoints kept in the history
+# (scripts/gpu_ckpt_vault.sh): they are restored to gpu_ckpt_a/, gpu_ckpt_b/, ... and get carry calls,
+# and the stage's call restores them (CKPT=1)
+ckpts=
+if [ "${RESUME:-0}" = 1 ]; then
+  bash scripts/gpu_ckpt_vault.sh restore > /dev/null || exit 2
+  ckpts=$(ls -d gpu_ckpt_[a-z] | sort)
+fi
+# the day's calls, in order: the wheels first (the second set's check imports mujoco), then one call a
+# folder; the first call also takes the smallest checkpoint folder and the smallest warp chunk where
+# they fit beside .whl_a (2026-12-22: ten calls instead of twelve)
+sz() { du -cb "$@" | tail -1 | cut -f1; }
+first=(.whl_a); firstcp=()
+if [ "${PREP_DEVICE:-1}" = 1 ]; then
+  for pick in "$(for d in $ckpts; do echo "$(sz "$d") $d"; done | sort -n | head -1 | cut -d' ' -f2)" \
+              "$(for d in $stages; do echo "$(sz "$d") $d"; done | sort -n | head -1 | cut -d' ' -f2)"; do
+    [ -n "$pick" ] || continue
+    [ $(( tree + $(sz "${first[@]}" "$pick") )) -le "$limit" ] && first+=("$pick")
+  done
+fi
+inlist() { local x=$1; shift; for y in "$@"; do [ "$x" = "$y" ] && return 0; done; return 1; }
+for d in "${first[@]:1}"; do case "$d" in gpu_ckpt_*) firstcp+=("$d/ckpt.part.*") ;; *) firstcp+=("$d/part.*") ;; esac; done
+carries=$(printf '"%s", ' "${first[@]}"); carries="[${carries%, }]"
+cmd1="python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl_a/*.whl"
+[ "${#firstcp[@]}" -eq 0 ] || cmd1="$cmd1 && mkdir -p /root/stage && cp ${firstcp[*]} /root/stage/"
+echo "device calls, back to back on one warm machine:"
+echo "  1. carry $carries   $cmd1 && nvidia-smi --query-gpu=name --format=csv,noheader"
+echo '  2. carry [".whl_b"]   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site_b .whl_b/*.whl && cp -a /tmp/site_b/. /tmp/site/ && PYTHONPATH=/tmp/site python3 -c "import mujoco, mujoco.mjx, pydantic, yaml"'
 n=3; for d in ${stages:-.stage0 .stage1 .stage2}; do
+  inlist "$d" "${first[@]}" && continue
   printf '  %s. carry ["%s"]  mkdir -p /root/stage && cp %s/part.* /root/stage/\n' "$n" "$d" "$d"; n=$((n + 1))
 done
 if [ -n "${cache:-}" ]; then
   printf '  %s. carry ["gpu_cache"]  bash scripts/gpu_compile_cache.sh unpack\n' "$n"; n=$((n + 1))
 fi
+for d in $ckpts; do
+  inlist "$d" "${first[@]}" && continue
+  printf '  %s. carry ["%s"]  mkdir -p /root/stage && cp %s/ckpt.part.* /root/stage/\n' "$n" "$d" "$d"; n=$((n + 1))
+done
+ck=; [ -z "$ckpts" ] || ck="CKPT=1 "
 cat <<TXT
   $n. carry ["gpu_store", "gpu_code"], timeout_s 600
-     SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=510 GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
-then after each call: KEEP=$STORE bash scripts/gpu_take_in.sh FILES_AT $parent CALL_NAME
+     ${ck}SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=510 GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
 TXT
+[ -z "$ckpts" ] || echo "     then, on the same warm machine at once: bash scripts/gpu_ckpt_rest.sh (nothing carried)"
+echo "then after each call: ${ck:+REST=FILES_AT_OF_REST }KEEP=$STORE bash scripts/gpu_take_in.sh FILES_AT $parent CALL_NAME"
