@@ -10,20 +10,12 @@ import tarfile
 from pathlib import Path
 
 import pytest
+from git_fixtures import GIT_ENV, commit_all
+from git_fixtures import git as _git
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "gpu_ckpt_vault.sh"
 pytestmark = pytest.mark.skipif(shutil.which("git") is None or shutil.which("bash") is None,
                                 reason="needs git and bash")
-GIT_ENV = {"PATH": "/usr/bin:/bin", "HOME": "/nonexistent", "GIT_CONFIG_NOSYSTEM": "1",
-           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.invalid",
-           "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@example.invalid"}
-
-
-def _git(repo: Path, *args: str) -> str:
-    return subprocess.run(["git", *args], cwd=repo, env=GIT_ENV, check=True, capture_output=True,
-                          text=True).stdout
-
-
 def _run(repo: Path, *args: str):
     return subprocess.run(["bash", "scripts/gpu_ckpt_vault.sh", *args], cwd=repo, env=GIT_ENV,
                           capture_output=True, text=True, timeout=60)
@@ -50,9 +42,7 @@ def repo(tmp_path):
     shutil.copy(SCRIPT, r / "scripts" / SCRIPT.name)
     (r / "README.md").write_text("x\n")
     (r / ".gitignore").write_text("/gpu_ckpt/\n/gpu_ckpt_*/\n/gpu_calls/\n")
-    _git(r, "init", "-q", "-b", "main")
-    _git(r, "add", "-A")
-    _git(r, "commit", "-qm", "start")
+    commit_all(r)
     return r
 
 

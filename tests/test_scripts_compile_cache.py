@@ -11,6 +11,8 @@ import tarfile
 from pathlib import Path
 
 import pytest
+from git_fixtures import GIT_ENV, commit_all
+from git_fixtures import git as _git
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "gpu_compile_cache.sh"
@@ -119,16 +121,6 @@ def test_refusals_are_one_line_exit_2(tmp_path, cmd, msg):
 
 # keep / restore: the cache kept in a repository's history, restored in a clone
 
-GIT_ENV = {"PATH": "/usr/bin:/bin", "HOME": "/nonexistent", "GIT_CONFIG_NOSYSTEM": "1",
-           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.invalid",
-           "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@example.invalid"}
-
-
-def _git(repo: Path, *args: str) -> str:
-    return subprocess.run(["git", *args], cwd=repo, env=GIT_ENV, check=True, capture_output=True,
-                          text=True).stdout
-
-
 def _in_repo(repo: Path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(["bash", str(SCRIPT), *args], cwd=repo, env=GIT_ENV, capture_output=True,
                           text=True, timeout=60)
@@ -142,9 +134,7 @@ def _repo_with_pack(tmp: Path) -> Path:
     (repo / "reports").mkdir(parents=True)
     (repo / "reports" / "README.md").write_text("results\n")
     (repo / ".gitignore").write_text("/gpu_cache/\n")
-    _git(repo, "init", "-q", "-b", "main")
-    _git(repo, "add", "-A")
-    _git(repo, "commit", "-qm", "start")
+    commit_all(repo)
     _carry(tmp)
     return repo
 

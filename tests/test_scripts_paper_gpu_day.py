@@ -12,6 +12,7 @@ import tarfile
 from pathlib import Path
 
 import pytest
+from git_fixtures import GIT_ENV, commit_all
 
 ROOT = Path(__file__).resolve().parents[1]
 PINNED = ROOT / "reports" / "paper_gpu" / "sdo-d3be9ecc5cb4.tar.gz"  # the study's code (paper_gpu_plan.md)
@@ -195,23 +196,28 @@ def test_warp_is_staged_in_chunks_that_fit_beside_the_tree(tmp_path):
     assert "leaves under 8 MiB a call for warp-lang's chunks" in r.stderr and "Traceback" not in r.stderr
 
 
+def _day_checkout(tmp: Path, script: str, ignored: str) -> tuple[Path, dict[str, str]]:
+    """A committed checkout ready for a day (pinned code, wheels, warp chunks, ``script`` beside
+    paper_gpu_day.sh, ``ignored`` git-ignored) and the environment to run the day in."""
+    repo = _checkout(tmp)
+    shutil.copy(ROOT / "scripts" / script, repo / "scripts")
+    _pinned_code(repo / "gpu_code")
+    (repo / ".gitignore").write_text(f".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\n{ignored}\n")
+    _wheels(repo / ".whl")
+    _staged(repo)
+    (tmp / "stage.sh").write_text(FAKE_STAGE)
+    commit_all(repo)
+    env = {**os.environ, **{k: v for k, v in GIT_ENV.items() if k.startswith("GIT_")},
+           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "STAGE_CMD": f"bash {tmp / 'stage.sh'}"}
+    return repo, env
+
+
 def test_a_kept_compile_cache_is_restored_and_gets_its_own_carry_call(tmp_path):
     """A compile cache kept in the history (gpu_compile_cache.sh keep) comes back to gpu_cache/ and the
     day prints its carry call (unpack) before the stage's; a cache whose blob is not the manifest's
     stops the day with one line."""
-    repo = _checkout(tmp_path)
-    shutil.copy(ROOT / "scripts" / "gpu_compile_cache.sh", repo / "scripts")
-    _pinned_code(repo / "gpu_code")
-    (repo / ".gitignore").write_text(".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\ngpu_cache/\n")
-    _wheels(repo / ".whl")
-    _staged(repo)
-    (tmp_path / "stage.sh").write_text(FAKE_STAGE)
-    genv = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "GIT_CONFIG_NOSYSTEM": "1",
-            "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.invalid",
-            "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@example.invalid"}
-    subprocess.run(["git", "init", "-q"], cwd=repo, check=True, env=genv)
-    subprocess.run(["git", "add", "-A"], cwd=repo, check=True, env=genv)
-    subprocess.run(["git", "commit", "-qm", "start"], cwd=repo, check=True, env=genv)
+    repo, env = _day_checkout(tmp_path, "gpu_compile_cache.sh", "gpu_cache/")
     cache = repo / "gpu_cache"
     cache.mkdir()
     with tarfile.open(cache / "compile_cache.tar.gz", "w:gz") as t:
@@ -219,14 +225,11 @@ def test_a_kept_compile_cache_is_restored_and_gets_its_own_carry_call(tmp_path):
         info.size = 4
         t.addfile(info, io.BytesIO(b"xla!"))
     subprocess.run("sha256sum compile_cache.tar.gz > compile_cache.sha256", shell=True, cwd=cache, check=True)
-    kept = subprocess.run(["bash", "scripts/gpu_compile_cache.sh", "keep", "c1"], cwd=repo, env=genv,
+    kept = subprocess.run(["bash", "scripts/gpu_compile_cache.sh", "keep", "c1"], cwd=repo, env=GIT_ENV,
                           capture_output=True, text=True, timeout=60)
     assert kept.returncode == 0, kept.stderr
     packed = (cache / "compile_cache.tar.gz").read_bytes()
     shutil.rmtree(cache)
-    env = {**os.environ, **{k: v for k, v in genv.items() if k.startswith("GIT_")},
-           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
-           "STAGE_CMD": f"bash {tmp_path / 'stage.sh'}"}
     day = ["bash", str(repo / "scripts" / "paper_gpu_day.sh")]
     ok = subprocess.run([*day, str(tmp_path / "p1")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
     assert ok.returncode == 0, ok.stdout + ok.stderr
@@ -247,18 +250,7 @@ def test_a_resumed_day_lists_every_checkpoint_carry_and_the_stage_call_restores_
     """RESUME=1: the newest checkpoint set kept in the history comes back as one carry folder a part,
     the smallest folder rides with the first call's wheels, every other folder has its own call before
     the stage's, and the stage's call is made with CKPT=1 and followed by gpu_ckpt_rest.sh."""
-    repo = _checkout(tmp_path)
-    shutil.copy(ROOT / "scripts" / "gpu_ckpt_vault.sh", repo / "scripts")
-    _pinned_code(repo / "gpu_code")
-    (repo / ".gitignore").write_text(".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\n/gpu_ckpt/\n/gpu_ckpt_*/\n")
-    _wheels(repo / ".whl")
-    _staged(repo)
-    (tmp_path / "stage.sh").write_text(FAKE_STAGE)
-    genv = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path), "GIT_CONFIG_NOSYSTEM": "1",
-            "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.invalid",
-            "GIT_COMMITTER_NAME": "t", "GIT_COMMITTER_EMAIL": "t@example.invalid"}
-    for args in (["init", "-q"], ["add", "-A"], ["commit", "-qm", "start"]):
-        subprocess.run(["git", *args], cwd=repo, check=True, env=genv)
+    repo, env = _day_checkout(tmp_path, "gpu_ckpt_vault.sh", "/gpu_ckpt/\n/gpu_ckpt_*/")
     buf = io.BytesIO()  # two runs' checkpoints (generated bytes), as three parts: 12 MiB, 12 MiB, the rest
     with tarfile.open(fileobj=buf, mode="w") as t:
         for key in ("aaa", "bbb"):
@@ -271,15 +263,12 @@ def test_a_resumed_day_lists_every_checkpoint_carry_and_the_stage_call_restores_
     step = 12 * 1048576
     for i in range(3):
         (repo / "gpu_ckpt" / f"ckpt.part.{i:02d}").write_bytes(raw[i * step:(i + 1) * step])
-    kept = subprocess.run(["bash", "scripts/gpu_ckpt_vault.sh", "keep", "call19"], cwd=repo, env=genv,
+    kept = subprocess.run(["bash", "scripts/gpu_ckpt_vault.sh", "keep", "call19"], cwd=repo, env=GIT_ENV,
                           capture_output=True, text=True, timeout=60)
     assert kept.returncode == 0, kept.stderr
     shutil.rmtree(repo / "gpu_ckpt")
-    env = {**os.environ, **{k: v for k, v in genv.items() if k.startswith("GIT_")}, "RESUME": "1",
-           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
-           "STAGE_CMD": f"bash {tmp_path / 'stage.sh'}"}
     ok = subprocess.run(["bash", str(repo / "scripts" / "paper_gpu_day.sh"), str(tmp_path / "p")], cwd=repo,
-                        env=env, capture_output=True, text=True, timeout=600)
+                        env={**env, "RESUME": "1"}, capture_output=True, text=True, timeout=600)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     folders = sorted(p.name for p in repo.glob("gpu_ckpt_*"))
     assert b"".join(p.read_bytes() for p in sorted(repo.glob("gpu_ckpt_*/ckpt.part.*"))) == raw
