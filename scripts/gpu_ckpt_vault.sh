@@ -31,6 +31,7 @@ MANIFEST=${MANIFEST:-reports/paper_gpu/ckpt_vault.json}
 VAULT=vault/ckpt
 SRC=gpu_ckpt
 die() { echo "error: $*" >&2; exit 2; }
+. scripts/vault_lib.sh || die "scripts/vault_lib.sh: cannot be read"
 usage="usage: gpu_ckpt_vault.sh keep CALL_NAME | restore [CALL_NAME]"
 cmd=${1:-}
 git rev-parse --git-dir > /dev/null 2>&1 || die "$PWD is not a git checkout"
@@ -62,17 +63,12 @@ keep)
   fi
   listing=$(cat "${parts[@]}" | tar -tf - 2>/dev/null) || die "$SRC/ckpt.part.*: the parts do not make one tar"
   old=$(git rev-parse HEAD)
-  idx=$(mktemp)
   man=$(mktemp)
-  trap 'rm -f "$idx" "$man"' EXIT
-  # commit 1: HEAD's tree plus the parts (a temporary index: the real one is not touched)
-  GIT_INDEX_FILE=$idx git read-tree "$old"
-  for f in "${parts[@]}"; do
-    blob=$(git hash-object -w "$f")
-    GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$blob,$VAULT/$(basename "$f")"
-  done
-  c1=$(git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$old" \
-       -m "vault: checkpoint parts of GPU call $name (out of the tree again in the next commit)")
+  trap 'rm -f "$man"' EXIT
+  # commit 1: HEAD's tree plus the parts
+  pairs=(); for f in "${parts[@]}"; do pairs+=("$VAULT/$(basename "$f")=$f"); done
+  c1=$(vault_stash "$old" "vault: checkpoint parts of GPU call $name (out of the tree again in the next commit)" "${pairs[@]}") \
+    || die "the parts could not be committed"
   # commit 2: HEAD's tree plus the manifest's new entry
   { git show "$old:$MANIFEST" 2>/dev/null || echo '{"kept": []}'; } | python3 -c '
 import hashlib, json, os, re, sys, datetime
@@ -92,15 +88,9 @@ m["kept"].append({
 json.dump(m, sys.stdout, indent=1)
 sys.stdout.write("\n")
 ' "$name" "$c1" "$listing" "${parts[@]}" > "$man"
-  GIT_INDEX_FILE=$idx git read-tree "$old"
-  GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$(git hash-object -w "$man"),$MANIFEST"
-  c2=$(git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$c1" \
-       -m "vault: $MANIFEST names the parts of GPU call $name, kept in ${c1:0:12}")
-  git update-ref -m "gpu_ckpt_vault keep $name" HEAD "$c2" "$old" || die "HEAD moved while keeping; nothing changed"
-  # the manifest in the index and the working tree is now HEAD's
-  git reset -q -- "$MANIFEST"
-  mkdir -p "$(dirname "$MANIFEST")"
-  cp "$man" "$MANIFEST.tmp" && mv "$MANIFEST.tmp" "$MANIFEST"
+  # commit 2: HEAD's tree plus the manifest's new entry; the branch moves to it
+  c2=$(vault_publish "$old" "$c1" "$man" "$MANIFEST" "vault: $MANIFEST names the parts of GPU call $name, kept in ${c1:0:12}" \
+       "gpu_ckpt_vault keep $name") || die "HEAD moved while keeping; nothing changed"
   echo "kept: ${#parts[@]} part(s), $(du -cb "${parts[@]}" | tail -1 | cut -f1) bytes, $(echo "$listing" | grep -c '/checkpoints/ckpt-' || true) checkpoint(s) in commit ${c1:0:12}; HEAD ${c2:0:12}"
   ;;
 restore)

@@ -30,6 +30,7 @@
 # match, a tar that does not read) are one line with exit 2, and unpack then extracts nothing.
 set -uo pipefail
 die() { echo "error: $*" >&2; exit 2; }
+. "$(dirname "$0")/vault_lib.sh" || die "$(dirname "$0")/vault_lib.sh: cannot be read"
 WARP_CACHE=${WARP_CACHE_DIR:-$HOME/.cache/warp}
 JAX_CACHE=${JAX_COMPILATION_CACHE_DIR:-/tmp/jaxcache}
 SRC=${CACHE_SRC:-gpu_cache}
@@ -83,12 +84,10 @@ keep)
   python3 -c 'import json,sys; m=json.loads(sys.argv[1]); sys.exit(3 if any(e["name"]==sys.argv[2] for e in m["kept"]) else 4 if any(e["sha256"]==sys.argv[3] for e in m["kept"]) else 0)' "$prev" "$name" "$sha"
   case $? in 0) ;; 3) die "$MANIFEST: a cache named $name is kept already" ;;
     4) die "$MANIFEST: this cache (sha256 ${sha:0:12}) is kept already" ;; *) die "$MANIFEST: not a cache manifest" ;; esac
-  idx=$(mktemp); man=$(mktemp)
-  trap 'rm -f "$idx" "$man"' EXIT
-  GIT_INDEX_FILE=$idx git read-tree "$old"
-  GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$(git hash-object -w "$f"),$VAULT/compile_cache.tar.gz"
-  c1=$(git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$old" \
-       -m "vault: compile cache $name (out of the tree again in the next commit)")
+  man=$(mktemp)
+  trap 'rm -f "$man"' EXIT
+  c1=$(vault_stash "$old" "vault: compile cache $name (out of the tree again in the next commit)" \
+       "$VAULT/compile_cache.tar.gz=$f") || die "the cache could not be committed"
   python3 -c '
 import json, sys, datetime
 prev, name, commit, path, sha, size, nfiles = sys.argv[1:8]
@@ -99,14 +98,8 @@ m["kept"].append({"name": name, "commit": commit, "path": path, "sha256": sha, "
 json.dump(m, sys.stdout, indent=1); sys.stdout.write("\n")
 ' "$prev" "$name" "$c1" "$VAULT/compile_cache.tar.gz" "$sha" "$(stat -c %s "$f")" "$nfiles" > "$man" \
     || die "$MANIFEST: the new entry could not be written"
-  GIT_INDEX_FILE=$idx git read-tree "$old"
-  GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$(git hash-object -w "$man"),$MANIFEST"
-  c2=$(git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$c1" \
-       -m "vault: $MANIFEST names compile cache $name, kept in ${c1:0:12}")
-  git update-ref -m "gpu_compile_cache keep $name" HEAD "$c2" "$old" || die "HEAD moved while keeping; nothing changed"
-  git reset -q -- "$MANIFEST"
-  mkdir -p "$(dirname "$MANIFEST")"
-  cp "$man" "$MANIFEST.tmp" && mv "$MANIFEST.tmp" "$MANIFEST"
+  c2=$(vault_publish "$old" "$c1" "$man" "$MANIFEST" "vault: $MANIFEST names compile cache $name, kept in ${c1:0:12}" \
+       "gpu_compile_cache keep $name") || die "HEAD moved while keeping; nothing changed"
   echo "kept: compile cache $name, $(stat -c %s "$f") bytes ($nfiles files) in commit ${c1:0:12}; HEAD ${c2:0:12}"
   ;;
 restore)

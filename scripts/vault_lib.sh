@@ -1,0 +1,34 @@
+# Sourced by scripts/gpu_ckpt_vault.sh and scripts/gpu_compile_cache.sh: keep files in the repository's
+# history without the tree ever holding them. Two commits made with git's plumbing and a temporary
+# index (the real index and the working tree are not touched):
+#   c1=$(vault_stash OLD MESSAGE PATH=FILE ...)   OLD's tree plus each FILE at PATH, parent OLD
+#   vault_publish OLD C1 MANFILE MANIFEST MESSAGE REFLOG
+#       OLD's tree plus MANFILE at MANIFEST, parent C1; the branch moves to it from OLD in one atomic
+#       ref update (fails, changing nothing, if HEAD moved), then MANIFEST in the index and the working
+#       tree becomes the committed one (written atomically). Prints the new HEAD.
+vault_stash() {
+  local old=$1 msg=$2 idx pair; shift 2
+  idx=$(mktemp)
+  GIT_INDEX_FILE=$idx git read-tree "$old" || { rm -f "$idx"; return 1; }
+  for pair in "$@"; do
+    GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$(git hash-object -w "${pair#*=}"),${pair%%=*}" \
+      || { rm -f "$idx"; return 1; }
+  done
+  git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$old" -m "$msg"
+  local rc=$?; rm -f "$idx"; return $rc
+}
+
+vault_publish() {
+  local old=$1 c1=$2 man=$3 manifest=$4 msg=$5 reflog=$6 idx c2
+  idx=$(mktemp)
+  GIT_INDEX_FILE=$idx git read-tree "$old" \
+    && GIT_INDEX_FILE=$idx git update-index --add --cacheinfo "100644,$(git hash-object -w "$man"),$manifest" \
+    && c2=$(git commit-tree "$(GIT_INDEX_FILE=$idx git write-tree)" -p "$c1" -m "$msg") \
+    || { rm -f "$idx"; return 1; }
+  rm -f "$idx"
+  git update-ref -m "$reflog" HEAD "$c2" "$old" || return 1
+  git reset -q -- "$manifest"
+  mkdir -p "$(dirname "$manifest")"
+  cp "$man" "$manifest.tmp" && mv "$manifest.tmp" "$manifest"
+  echo "$c2"
+}
