@@ -17,9 +17,9 @@
 # SPEC (default experiments/gpu.yaml) picks the study; a spec with `backend: warp` unpacks the staged
 # warp-lang first (scripts/warp_site.sh; the staging calls are in gpu_warp_call.sh's header).
 # CKPT=1 also brings back the newest checkpoint of every run this call trained, as
-# $OUT/ckpt.part.NN (a tar split into 15 MiB parts, with ckpt.sha256; the first three parts come back
-# with the call, the rest with scripts/gpu_ckpt_rest.sh made next on the same warm machine, since a call
-# brings back at most 64 MiB in all); the next call restores them from the carried
+# $OUT/ckpt.part.NN (an xz-compressed tar split into 15 MiB parts, scripts/ckpt_lib.sh, with
+# ckpt.sha256; as many parts come back with the call as fit its 64 MiB and 8 files, which ten formal runs'
+# do, the rest with scripts/gpu_ckpt_rest.sh made next on the same warm machine); the next call restores them from the carried
 # gpu_ckpt/ckpt.part.* and from /root/stage/ckpt.part.* (parts copied there by earlier calls on the
 # same warm machine), so a run too long for one call resumes across calls and days.
 #   reeval   scripts/reevaluate.py on REEVAL_STAGE's (default formal) stored policies with 512 envs and
@@ -29,6 +29,7 @@
 # working days keeps the code it started with. FILE replaces this tree's sdo/ before anything runs, so
 # what trains and the runs' code version (a hash of sdo/) are the study's own, whatever main holds now.
 set -uo pipefail
+. "$(dirname "$0")/ckpt_lib.sh" || { echo "error: scripts/ckpt_lib.sh: cannot be read" | tee "$OUT/error.txt"; exit 3; }
 if [ -n "${STUDY_CODE:-}" ]; then
   [ -f "$STUDY_CODE" ] || { echo "error: STUDY_CODE $STUDY_CODE: no such file" | tee "$OUT/error.txt"; exit 2; }
   rm -rf sdo && tar -xzf "$STUDY_CODE" \
@@ -76,7 +77,7 @@ fi
 ck=$(ls gpu_ckpt/ckpt.part.* "$STAGE"/ckpt.part.* 2>/dev/null | awk -F/ '{print $NF" "$0}' | sort -u -k1,1 | cut -d' ' -f2)
 if [ -n "$ck" ]; then
   # shellcheck disable=SC2086
-  cat $ck | tar -xf - -C $STORE --skip-old-files && echo "restored $(echo "$ck" | wc -l) checkpoint part(s)" \
+  ckpt_stream $ck | tar -xf - -C $STORE --skip-old-files && echo "restored $(echo "$ck" | wc -l) checkpoint part(s)" \
     || { echo "error: the checkpoint parts do not make one archive (one missing?)" | tee "$OUT/error.txt"; exit 3; }
 fi
 # policies carried in gpu_policies/*.tar.gz (e.g. a stage's finished runs, below; or for reeval)
@@ -175,15 +176,25 @@ for st in "${ONLY[@]}"; do
     (cd $STORE && find runs -path '*/checkpoints/ckpt-*' \( -name '*.bin' -o -name '*.npz' \) -newer "$MARK" | sort | awk -F/ '{d=$0; sub("/[^/]*$","",d); last[d]=$0} END {for (d in last) print last[d]}' \
       | while read -r f; do grep -q '"status": *"done"' "${f%%/checkpoints/*}/status.json" 2>/dev/null || echo "$f"; done \
       | sort > "$OUT/ckpt.list" && rm -rf "$PARTS" && mkdir -p "$PARTS" \
-      && tar -cf - -T "$OUT/ckpt.list" | split -b 15M -d -a 2 - "$PARTS"/ckpt.part.)
+      && tar -cf - -T "$OUT/ckpt.list" | ckpt_compress | split -b 15M -d -a 2 - "$PARTS"/ckpt.part.)
     n=$(ls "$PARTS"/ckpt.part.* 2>/dev/null | wc -l)
     (cd "$PARTS" && sha256sum ckpt.part.* > "$OUT/ckpt.sha256")
-    # a call brings back 64 MiB in all: the first three parts come back now, the rest with the
-    # next command on the same warm machine, `bash scripts/gpu_ckpt_rest.sh` (nothing carried)
-    rm -f "$OUT"/ckpt.part.*
-    for f in $(ls "$PARTS"/ckpt.part.* 2>/dev/null | head -3); do cp "$f" "$OUT/"; done
-    echo "checkpoints: $(wc -l < "$OUT/ckpt.list") run(s) in $n part(s), $(ls "$OUT"/ckpt.part.* 2>/dev/null | wc -l) back now" | tee -a "$OUT/wall.txt"
-    [ "$n" -le 3 ] || echo "the other $((n - 3)) part(s): run scripts/gpu_ckpt_rest.sh next, before the machine goes (~30 s)" | tee -a "$OUT/wall.txt"
+    # a call brings back at most 8 files and 64 MiB in all: as many parts come back now as fit beside
+    # what else is in $OUT (kept under CKPT_BACK_MIB, default 62, with 1 MiB and one file left for the
+    # logs archive and one more file for an extra's JSON), the rest with the next command on the same
+    # warm machine, `bash scripts/gpu_ckpt_rest.sh` (nothing carried), which reads $PARTS/sent
+    rm -f "$OUT"/ckpt.part.* "$PARTS/sent"
+    others=$(find "$OUT" -maxdepth 1 -type f ! -name '*.txt' ! -name '*.log' ! -name 'ckpt.*')
+    room_b=$(( ${CKPT_BACK_MIB:-62} * 1048576 - 1048576 - $(echo "$others" | grep . | xargs -r stat -c %s | awk '{s += $1} END {print s + 0}') ))
+    room_f=$(( 8 - 2 - $(echo "$others" | grep -c . || true) ))
+    sent=0
+    for f in $(ls "$PARTS"/ckpt.part.* 2>/dev/null); do
+      sz=$(stat -c %s "$f")
+      { [ "$sent" -lt "$room_f" ] && [ "$sz" -le "$room_b" ]; } || break
+      cp "$f" "$OUT/" && basename "$f" >> "$PARTS/sent"; sent=$((sent + 1)); room_b=$((room_b - sz))
+    done
+    echo "checkpoints: $(wc -l < "$OUT/ckpt.list") run(s) in $n part(s) ($(cat "$PARTS"/ckpt.part.* 2>/dev/null | wc -c) bytes xz), $sent back now" | tee -a "$OUT/wall.txt"
+    [ "$n" -le "$sent" ] || echo "the other $((n - sent)) part(s): run scripts/gpu_ckpt_rest.sh next, before the machine goes (~30 s)" | tee -a "$OUT/wall.txt"
   fi
 done
 ls -la "$OUT"

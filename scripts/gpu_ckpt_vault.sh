@@ -32,6 +32,7 @@ VAULT=vault/ckpt
 SRC=gpu_ckpt
 die() { echo "error: $*" >&2; exit 2; }
 . scripts/vault_lib.sh || die "scripts/vault_lib.sh: cannot be read"
+. scripts/ckpt_lib.sh || die "scripts/ckpt_lib.sh: cannot be read"
 usage="usage: gpu_ckpt_vault.sh keep CALL_NAME | restore [CALL_NAME]"
 cmd=${1:-}
 git rev-parse --git-dir > /dev/null 2>&1 || die "$PWD is not a git checkout"
@@ -61,7 +62,7 @@ keep)
         || die "$f: its sha256 is not the one in $sums"
     done
   fi
-  listing=$(cat "${parts[@]}" | tar -tf - 2>/dev/null) || die "$SRC/ckpt.part.*: the parts do not make one tar"
+  listing=$(ckpt_stream "${parts[@]}" | tar -tf - 2>/dev/null) || die "$SRC/ckpt.part.*: the parts do not make one tar"
   old=$(git rev-parse HEAD)
   man=$(mktemp)
   trap 'rm -f "$man"' EXIT
@@ -121,7 +122,7 @@ for p in e["parts"]:
     [ "$(sha256sum "$tmp/$part" | cut -d' ' -f1)" = "$sha" ] || die "$path/$part in $commit: its sha256 is not the manifest's"
     [ "$(stat -c %s "$tmp/$part")" = "$bytes" ] || die "$path/$part in $commit: its size is not the manifest's"
   done < <(tail -n +2 <<< "$plan")
-  cat "$tmp"/ckpt.part.* | tar -tf - > /dev/null 2>&1 || die "the parts in $commit do not make one tar"
+  ckpt_stream "$tmp"/ckpt.part.* | tar -tf - > /dev/null 2>&1 || die "the parts in $commit do not make one tar"
   # all checked: replace gpu_ckpt/ and lay out the carries, as many parts a folder as fit beside the
   # tree in one call (63 MiB, scripts/paper_gpu_day.sh): two while the tree was under ~35 MB, one
   # since (37.3 MB on 2026-12-21); PER_CALL=N sets it

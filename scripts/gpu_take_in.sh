@@ -21,6 +21,7 @@
 # A call made without CKPT=1 brings its small files back loose (gpu.txt, stages.log, wall.txt): they
 # go to gpu_calls/CALL_NAME/ too.
 set -euo pipefail
+. "$(dirname "$0")/ckpt_lib.sh" || { echo "error: scripts/ckpt_lib.sh: cannot be read" >&2; exit 2; }
 from=${1:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
 parent=${2:?usage: gpu_take_in.sh FROM STORE_PARENT [CALL_NAME]}
 name=${3:-$(date -u +%Y%m%d-%H%M%S)}
@@ -56,7 +57,7 @@ if [ -n "$sums" ]; then  # every part the call made, each with its sha256
 fi
 if [ -n "$parts" ]; then
   # shellcheck disable=SC2086
-  cat $parts | tar -tf - > /dev/null 2>&1 || { echo "error: $from/ckpt.part.*: the parts do not make one archive" >&2; exit 2; }
+  ckpt_stream $parts | tar -tf - > /dev/null 2>&1 || { echo "error: $from/ckpt.part.*: the parts do not make one archive" >&2; exit 2; }
 fi
 mkdir -p "$parent/runs" gpu_policies "gpu_calls/$name" gpu_ckpt gpu_store
 tar -xzf "$from/store.tar.gz" -C "$parent"

@@ -41,6 +41,7 @@ def repo(tmp_path):
     (r / "scripts").mkdir(parents=True)
     shutil.copy(SCRIPT, r / "scripts" / SCRIPT.name)
     shutil.copy(SCRIPT.parent / "vault_lib.sh", r / "scripts" / "vault_lib.sh")
+    shutil.copy(SCRIPT.parent / "ckpt_lib.sh", r / "scripts" / "ckpt_lib.sh")
     (r / "README.md").write_text("x\n")
     (r / ".gitignore").write_text("/gpu_ckpt/\n/gpu_ckpt_*/\n/gpu_calls/\n")
     commit_all(r)

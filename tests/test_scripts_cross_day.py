@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SCRIPTS = ("gpu_call.sh", "gpu_take_in.sh", "gpu_ckpt_vault.sh", "vault_lib.sh", "gpu_ckpt_rest.sh")
+SCRIPTS = ("gpu_call.sh", "gpu_take_in.sh", "gpu_ckpt_vault.sh", "vault_lib.sh", "ckpt_lib.sh", "gpu_ckpt_rest.sh")
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(shutil.which("git") is None or shutil.which("bash") is None,
                                  reason="needs git and bash")]

@@ -201,6 +201,7 @@ def test_a_warm_machines_store_is_not_overwritten_by_the_carried_one(tmp_path):
     (repo / "scripts").mkdir(parents=True)
     (repo / "experiments").mkdir()
     shutil.copy(SCRIPT.parent / "gpu_call.sh", repo / "scripts" / "gpu_call.sh")
+    shutil.copy(SCRIPT.parent / "ckpt_lib.sh", repo / "scripts" / "ckpt_lib.sh")
     (repo / "experiments" / "x.yaml").write_text("study: x\nstages: []\n")
     (repo / "gpu_store").mkdir()
     _tgz(repo / "gpu_store" / "store.tar.gz", {"runs/old/status.json": b'{"status": "partial"}',
@@ -239,6 +240,7 @@ def _fake_repo(tmp_path: Path, *, pruned_aware: bool) -> tuple[Path, dict]:
     (repo / "sdo" / "orchestrate").mkdir(parents=True)
     (repo / "sdo" / "orchestrate" / "store.py").write_text("PRUNED_FILE = 'pruned.json'\n" if pruned_aware else "X = 1\n")
     shutil.copy(SCRIPT.parent / "gpu_call.sh", repo / "scripts" / "gpu_call.sh")
+    shutil.copy(SCRIPT.parent / "ckpt_lib.sh", repo / "scripts" / "ckpt_lib.sh")
     (repo / "experiments" / "x.yaml").write_text("study: x\nstages: []\n")
     out = tmp_path / "out"
     out.mkdir()

@@ -202,6 +202,7 @@ def _day_checkout(tmp: Path, script: str, ignored: str) -> tuple[Path, dict[str,
     repo = _checkout(tmp)
     shutil.copy(ROOT / "scripts" / script, repo / "scripts")
     shutil.copy(ROOT / "scripts" / "vault_lib.sh", repo / "scripts")
+    shutil.copy(ROOT / "scripts" / "ckpt_lib.sh", repo / "scripts")
     _pinned_code(repo / "gpu_code")
     (repo / ".gitignore").write_text(f".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\n{ignored}\n")
     _wheels(repo / ".whl")
