@@ -147,5 +147,5 @@ cat <<TXT
   $n. carry ["gpu_store", "gpu_code"], timeout_s 600
      ${ck}SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=510 GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
 TXT
-[ -z "$ckpts" ] || echo "     then, on the same warm machine at once: bash scripts/gpu_ckpt_rest.sh (nothing carried)"
+[ -z "$ckpts" ] || echo "     then, on the same warm machine at once, if its wall.txt names parts left: bash scripts/gpu_ckpt_rest.sh (nothing carried)"
 echo "then after each call: ${ck:+REST=FILES_AT_OF_REST }KEEP=$STORE bash scripts/gpu_take_in.sh FILES_AT $parent CALL_NAME"
