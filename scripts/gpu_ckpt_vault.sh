@@ -14,7 +14,7 @@
 #      commit 1, each part's sha256 and size, and the run checkpoints the parts hold.
 # The branch moves to commit 2 in one atomic ref update (refused if HEAD moved meanwhile), so the
 # tracked tree never carries the parts (a call's 64 MiB would not hold them) while every clone with
-# the history does. Each kept set adds its size (~82 MB for ten runs) to the repository's history
+# the history does. Each kept set adds its size (~57 MB for ten runs since the parts are xz-compressed, 2026-12-23; ~83 MB before) to the repository's history
 # for good: history is not rewritten to drop superseded sets.
 #
 # restore: the entry's parts are read back out of its commit (git cat-file), each checked against
