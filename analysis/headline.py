@@ -20,7 +20,10 @@ from scipy import stats
 from analysis.stats import min_detectable_dz
 
 # What the paper reports for its formal study (Sec. 5.3, Table 5): the budget and the effect it found.
-PAPER = {"total_timesteps": 300_000_000, "seeds": 5, "mean_diff": 0.4795, "relative_pct": 2.92, "dz": 1.381}
+PAPER = {"total_timesteps": 300_000_000, "seeds": 5, "mean_diff": 0.4795, "relative_pct": 2.92, "dz": 1.381,
+         # Table 4: 2,048 envs x 200 steps a PPO update. PPO trains whole updates, so the paper's 300M
+         # is reached by the last update at or below it (732 updates, 299,827,200 env-steps)
+         "steps_per_update": 2048 * 200}
 # A bonus whose mean magnitude at the end of training is below this is numerically zero next to a
 # MimicReward of order 1 per step: the sdo arm then trains like the baseline.
 BONUS_ZERO = 1e-6
@@ -243,7 +246,7 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
             steps = pd.to_numeric(formal["total_timesteps"], errors="coerce").dropna()
             steps_v = float(steps.median()) if len(steps) else None
         short = []
-        if steps_v is not None and steps_v < PAPER["total_timesteps"]:
+        if steps_v is not None and steps_v <= PAPER["total_timesteps"] - PAPER["steps_per_update"]:
             short.append(f"{_steps(steps_v)} of the paper's {_steps(PAPER['total_timesteps'])} env-steps a run")
         if n_pairs and n_pairs < PAPER["seeds"]:
             short.append(f"{n_pairs} of its {PAPER['seeds']} paired seeds")

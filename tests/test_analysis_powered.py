@@ -295,3 +295,16 @@ def test_formal_stage_option_on_the_command_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--formal nope: not a formal-kind stage of this study" in err[0]
     assert not (tmp_path / "no").exists()
+
+
+@pytest.mark.parametrize("steps, short", [(732 * 409_600, False), (300_000_000, False),
+                                          (731 * 409_600, True), (20_480_000, True)])
+def test_budget_warning_counts_whole_ppo_updates(steps, short):
+    """The paper's 300M env-steps a run is reached by PPO's last whole update at or below it (732 of
+    Table 4's 2,048 x 200): five such pairs are the paper's budget, one update fewer is not."""
+    rows = powered_rows(n=PAPER["seeds"], stage="formal").assign(total_timesteps=steps)
+    h = build_headline(StudyTables(runs=rows), "s")
+    budget = [w for w in h.warnings if w.startswith("warning: budget below")]
+    assert bool(budget) is short, h.warnings
+    if short:
+        assert "of the paper's 300M env-steps a run" in budget[0], budget
