@@ -26,7 +26,7 @@ stages:
         calibration: ["walker/*"]
         validation: [deepmimic/walk, deepmimic/run]
         formal: [walk_turn]
-        # the stored study of reports/formal calibrated on the formal reference's own clips; issue 18
+        # the stored study of reports/formal_20m calibrated on the formal reference's own clips; issue 18
         # makes that an explicit choice (new studies: data.yaml's separated roles, gpu_prior.yaml)
         allow_overlap: [[pretrain, calibration], [calibration, formal]]
 

@@ -1,7 +1,7 @@
 """Do two stages' runs of the same condition and seed, with the same run settings, agree?
 
     python scripts/crosscheck.py --store /tmp/st/runs --stages diagnostic formal \
-        --out reports/formal/crosscheck_diagnostic_formal.json
+        --out reports/formal_20m/crosscheck_diagnostic_formal.json
 
 Why: ``experiments/gpu.yaml``'s diagnostic runs baseline and sdo with the formal stage's settings, so
 its runs of seeds 0-2 repeat formal runs, but in another call, often on another machine and in

@@ -1,7 +1,7 @@
 """Re-run the common evaluator (Sec. 4.4) on a stage's trained policies with more envs.
 
     python scripts/reevaluate.py --store /tmp/st/runs --dataset data/dataset.npz --stage formal \
-        --envs 512 --out reports/formal/reeval/formal_e512.json
+        --envs 512 --out reports/formal_20m/reeval/formal_e512.json
 
 Why: the study's evaluator (32 envs x 1000 steps, about 190 episodes a policy) has its own sampling
 noise, and the paired differences of the formal study are a few return points. This re-evaluates every

@@ -243,6 +243,15 @@ def test_uninterrupted_run(reference):
     assert runs["eval_return"].notna().all() and runs["eval_episode_length"].gt(0).all()
     assert set(runs["run_key"]) == {r.key for s in CONTROL for r in plan.stages[s].runs}
     assert (runs["total_timesteps"] == 4096).all()
+    # the provenance names, per control stage, the backend, its solver iterations and where the runs ran
+    prov = json.loads((rep / "provenance.json").read_text())["stages"]
+    assert set(prov) == set(CONTROL), prov
+    for s in CONTROL:
+        r1 = plan.stages[s].runs[0]
+        cfg_env = json.loads((d / "runs" / r1.key / "config.json").read_text())["config"]["env"]
+        assert prov[s]["backend"] == cfg_env.get("backend", "jax") and prov[s]["runs_done"] == len(plan.stages[s].runs)
+        assert prov[s]["solver_iterations"] == cfg_env["solver_iterations"], (s, prov[s], cfg_env)
+        assert prov[s]["total_timesteps"] == [4096] and prov[s]["devices"] and all(":" in x for x in prov[s]["devices"])
     paired = json.loads((rep / "paired.json").read_text())
     assert paired["available"] is True and paired["comparisons"]["return"]["seeds"] == [0, 1, 2]
     for fig in ("fig3_validation", "fig4_spearman", "fig5_diagnostic", "fig6_paired"):

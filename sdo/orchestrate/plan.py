@@ -183,7 +183,7 @@ class Plan:
 
         Runs are ordered seed first, so the conditions of one seed (the arms of a paired comparison)
         land in the same task whenever ``group_size`` holds them: one vmapped program on one machine.
-        A seed's result moves by several points between GPU models (reports/formal/crosscheck_diagnostic_formal.json), which a pair
+        A seed's result moves by several points between GPU models (reports/formal_20m/crosscheck_diagnostic_formal.json), which a pair
         split across two machines would add to the paired difference."""
         out = []
         for sp in self.stages.values():

@@ -41,7 +41,7 @@ def _versions() -> dict[str, str | None]:
 
 
 def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
-    rows, curves, extra = [], [], {"devices": set(), "calibration": None}
+    rows, curves, extra = [], [], {"devices": set(), "calibration": None, "stages": {}}
     for sp in plan.stages.values():
         for r in sp.runs:
             if sp.kind == "calibration" and r.key and store.run(r.key).state() == "done":
@@ -62,6 +62,18 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
                         row[k] = res[k]
                 if res.get("device"):
                     extra["devices"].add(str(res["device"]))
+                if store.run(r.key).state() == "done":  # what ran where, per stage (the report's provenance)
+                    stored = (store.run(r.key).config() or {}).get("config") or r.config or {}
+                    env = stored.get("env") or {}
+                    st = extra["stages"].setdefault(r.stage, {
+                        "kind": r.kind, "backend": res.get("backend", env.get("backend")),
+                        "solver_iterations": env.get("solver_iterations"), "ls_iterations": env.get("ls_iterations"),
+                        "devices": set(), "total_timesteps": set(), "runs_done": 0})
+                    st["runs_done"] += 1
+                    if res.get("device"):
+                        st["devices"].add(str(res["device"]))
+                    if res.get("total_timesteps") is not None:
+                        st["total_timesteps"].add(int(res["total_timesteps"]))
             rows.append(row)
             if r.key:
                 for m in store.run(r.key).read_metrics():
@@ -216,6 +228,10 @@ def collect_study(spec_path: str | None = None, store: str | None = None, experi
         "python": platform.python_version(), "host": platform.node(),
         "devices": sorted(extra["devices"]) or ["unknown"], "store": str(rs.root),
         "runs": {k: v for k, v in plan.counts().items()},
+        # per control stage with finished runs: the physics backend, its solver iterations, the devices
+        # its runs' results name and their env-steps
+        "stages": {name: {**st, "devices": sorted(st["devices"]), "total_timesteps": sorted(st["total_timesteps"])}
+                   for name, st in extra["stages"].items()},
     }
     return tables, study.name, provenance
 
