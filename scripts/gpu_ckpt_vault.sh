@@ -43,10 +43,7 @@ keep)
   [ -n "$name" ] || die "$usage"
   [[ "$name" =~ ^[A-Za-z0-9._-]+$ ]] || die "CALL_NAME '$name': only letters, digits, '.', '_' and '-'"
   git rev-parse -q --verify HEAD > /dev/null || die "the branch has no commit yet"
-  git diff --quiet HEAD -- "$MANIFEST" 2>/dev/null || die "$MANIFEST has uncommitted changes"
-  [ ! -e "$MANIFEST" ] || [ -n "$(git ls-tree --name-only HEAD -- "$MANIFEST")" ] \
-    || die "$MANIFEST is not committed (commit or move it first)"
-  [ -z "$(git ls-tree -r --name-only HEAD -- "$VAULT")" ] || die "$VAULT/ is in HEAD's tree (remove it first)"
+  why=$(vault_ready "$MANIFEST" "$VAULT") || die "$why"
   if [ -n "$(git ls-tree --name-only HEAD -- "$MANIFEST")" ] \
      && git show "HEAD:$MANIFEST" | python3 -c "import json,sys; sys.exit(0 if any(e['call']==sys.argv[1] for e in json.load(sys.stdin)['kept']) else 1)" "$name"; then
     die "$MANIFEST: call $name is kept already"

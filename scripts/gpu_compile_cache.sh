@@ -74,14 +74,11 @@ keep)
   (cd "$SRC" && sha256sum -c --quiet compile_cache.sha256 > /dev/null 2>&1) \
     || die "$f: its sha256 is not the one in $SRC/compile_cache.sha256"
   nfiles=$(tar -tzf "$f" 2>/dev/null | grep -vc '/$') || die "$f: not a readable tar.gz"
-  git diff --quiet HEAD -- "$MANIFEST" 2>/dev/null || die "$MANIFEST has uncommitted changes"
-  [ ! -e "$MANIFEST" ] || [ -n "$(git ls-tree --name-only HEAD -- "$MANIFEST")" ] \
-    || die "$MANIFEST is not committed (commit or move it first)"
-  [ -z "$(git ls-tree -r --name-only HEAD -- "$VAULT")" ] || die "$VAULT/ is in HEAD's tree (remove it first)"
+  why=$(vault_ready "$MANIFEST" "$VAULT") || die "$why"
   sha=$(sha256sum "$f" | cut -d' ' -f1)
   old=$(git rev-parse HEAD)
   prev=$(git show "$old:$MANIFEST" 2>/dev/null || echo '{"kept": []}')
-  python3 -c 'import json,sys; m=json.loads(sys.argv[1]); sys.exit(3 if any(e["name"]==sys.argv[2] for e in m["kept"]) else 4 if any(e["sha256"]==sys.argv[3] for e in m["kept"]) else 0)' "$prev" "$name" "$sha"
+  vault_clash "$prev" "$name" "$sha"
   case $? in 0) ;; 3) die "$MANIFEST: a cache named $name is kept already" ;;
     4) die "$MANIFEST: this cache (sha256 ${sha:0:12}) is kept already" ;; *) die "$MANIFEST: not a cache manifest" ;; esac
   man=$(mktemp)

@@ -1,4 +1,4 @@
-# Sourced by scripts/gpu_ckpt_vault.sh and scripts/gpu_compile_cache.sh: keep files in the repository's
+# Sourced by scripts/gpu_ckpt_vault.sh, scripts/gpu_compile_cache.sh and scripts/gpu_policy_vault.sh: keep files in the repository's
 # history without the tree ever holding them. Two commits made with git's plumbing and a temporary
 # index (the real index and the working tree are not touched):
 #   c1=$(vault_stash OLD MESSAGE PATH=FILE ...)   OLD's tree plus each FILE at PATH, parent OLD
@@ -31,4 +31,26 @@ vault_publish() {
   mkdir -p "$(dirname "$manifest")"
   cp "$man" "$manifest.tmp" && mv "$manifest.tmp" "$manifest"
   echo "$c2"
+}
+
+# vault_ready MANIFEST VAULT: whether a keep may start. Fails, printing why in one line, when MANIFEST
+# has uncommitted changes or exists untracked, or when VAULT/ is in HEAD's tree.
+vault_ready() {
+  local manifest=$1 vault=$2
+  git diff --quiet HEAD -- "$manifest" 2>/dev/null || { echo "$manifest has uncommitted changes"; return 1; }
+  [ ! -e "$manifest" ] || [ -n "$(git ls-tree --name-only HEAD -- "$manifest")" ] \
+    || { echo "$manifest is not committed (commit or move it first)"; return 1; }
+  [ -z "$(git ls-tree -r --name-only HEAD -- "$vault")" ] || { echo "$vault/ is in HEAD's tree (remove it first)"; return 1; }
+}
+
+# vault_clash PREV NAME SHA: exit status 3 when the manifest text PREV names an entry NAME already, 4 when
+# one holds a file of sha256 SHA, 5 when PREV is not a manifest ({"kept": [{"name", "sha256"}, ...]}), else 0.
+vault_clash() {
+  python3 -c '
+import json, sys
+try:
+    kept = json.loads(sys.argv[1])["kept"]
+    sys.exit(3 if any(e["name"] == sys.argv[2] for e in kept) else 4 if any(e["sha256"] == sys.argv[3] for e in kept) else 0)
+except (ValueError, KeyError, TypeError):
+    sys.exit(5)' "$1" "$2" "$3"
 }
