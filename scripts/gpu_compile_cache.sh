@@ -110,13 +110,9 @@ except (ValueError, KeyError, TypeError, IndexError) as err:
     print(f"bad {err}")
 ' "$MANIFEST") || true
   [ -n "${sha:-}" ] && [ "$commit" != bad ] || die "$MANIFEST: not a cache manifest, or no entry"
-  git cat-file -e "$commit^{commit}" 2>/dev/null \
-    || die "$MANIFEST: commit $commit is not in this clone's history (a shallow clone? fetch it first)"
   mkdir -p "$SRC"
   tmp=$SRC/.compile_cache.tmp
-  git cat-file blob "$commit:$path" > "$tmp" 2>/dev/null || { rm -f "$tmp"; die "commit $commit has no $path"; }
-  [ "$(sha256sum "$tmp" | cut -d' ' -f1)" = "$sha" ] || { rm -f "$tmp"; die "$path in $commit: its sha256 is not the manifest's"; }
-  [ "$(stat -c %s "$tmp")" = "$size" ] || { rm -f "$tmp"; die "$path in $commit: its size is not the manifest's"; }
+  why=$(vault_fetch "$commit" "$path" "$sha" "$size" "$tmp") || die "$MANIFEST: $why"
   mv "$tmp" "$SRC/compile_cache.tar.gz"
   (cd "$SRC" && sha256sum compile_cache.tar.gz > .sha.tmp && mv .sha.tmp compile_cache.sha256)
   echo "restored: compile cache of $commit into $SRC/; carry [\"$SRC\"]  bash scripts/gpu_compile_cache.sh unpack"

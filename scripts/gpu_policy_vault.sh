@@ -99,13 +99,9 @@ except (ValueError, KeyError, TypeError, IndexError):
     print("bad")
 ' "$MANIFEST" "$name") || true
   [ -n "${sha:-}" ] && [ "$commit" != bad ] || die "$MANIFEST: no policies named $name"
-  git cat-file -e "$commit^{commit}" 2>/dev/null \
-    || die "$MANIFEST: commit $commit is not in this clone's history (a shallow clone? fetch it first)"
   mkdir -p "$SRC"
   tmp=$SRC/.$name.tmp
-  git cat-file blob "$commit:$path" > "$tmp" 2>/dev/null || { rm -f "$tmp"; die "commit $commit has no $path"; }
-  [ "$(sha256sum "$tmp" | cut -d' ' -f1)" = "$sha" ] || { rm -f "$tmp"; die "$path in $commit: its sha256 is not the manifest's"; }
-  [ "$(stat -c %s "$tmp")" = "$size" ] || { rm -f "$tmp"; die "$path in $commit: its size is not the manifest's"; }
+  why=$(vault_fetch "$commit" "$path" "$sha" "$size" "$tmp") || die "$MANIFEST: $why"
   n=$(check_archive "$tmp" "$store" 2>&1) || { rm -f "$tmp"; die "$n"; }
   mv "$tmp" "$SRC/$name.tar.gz"
   if [ -n "$store" ]; then

@@ -54,3 +54,16 @@ try:
 except (ValueError, KeyError, TypeError):
     sys.exit(5)' "$1" "$2" "$3"
 }
+
+# vault_fetch COMMIT PATH SHA SIZE DEST: COMMIT's blob at PATH written to DEST, checked against the
+# manifest's SHA (sha256) and SIZE (bytes). Fails, printing why in one line and leaving no DEST, when
+# COMMIT is not in this clone's history, lacks PATH, or the blob is not the manifest's.
+vault_fetch() {
+  local commit=$1 path=$2 sha=$3 size=$4 dest=$5
+  git cat-file -e "$commit^{commit}" 2>/dev/null \
+    || { echo "commit $commit is not in this clone's history (a shallow clone? fetch it first)"; return 1; }
+  git cat-file blob "$commit:$path" > "$dest" 2>/dev/null || { rm -f "$dest"; echo "commit $commit has no $path"; return 1; }
+  [ "$(sha256sum "$dest" | cut -d' ' -f1)" = "$sha" ] \
+    || { rm -f "$dest"; echo "$path in $commit: its sha256 is not the manifest's"; return 1; }
+  [ "$(stat -c %s "$dest")" = "$size" ] || { rm -f "$dest"; echo "$path in $commit: its size is not the manifest's"; return 1; }
+}
