@@ -1,7 +1,8 @@
 """How far from the prior's targets does a policy's state land? d_state and the agreement it earns.
 
     python benchmarks/agreement_probe.py --calibration STORE/runs/<calibration run> \
-        [--checkpoint STORE/runs/<formal run> ...] [--envs 32] [--steps 200] [--out FILE]
+        [--checkpoint STORE/runs/<formal run> ...] [--policy STORE/runs/<finished formal run> ...]
+        [--envs 32] [--steps 200] [--out FILE]
 
 The SDO bonus is ``beta * c * exp(-d_state / tau_distance)`` (Eqs. 18-20). Its size in training
 depends on how close the states a policy visits come to the prior's targets, in the units of the
@@ -15,7 +16,10 @@ velocity term and Eq. 17's rotation term (each with its weight). The policies:
 - ``zero torque`` and the ``PD tracker`` (``--gains``, benchmarks/pd_feasibility.py's controller),
   each also with PPO's Gaussian action noise (``--action-std``);
 - each ``--checkpoint``: the policy of a control run's newest checkpoint (its actor and observation
-  normaliser; the checkpoint may come from either backend), deterministic and sampled as in training.
+  normaliser; the checkpoint may come from either backend), deterministic and sampled as in training;
+- each ``--policy``: a finished control run's ``artifacts/policy.msgpack`` (the policy its evaluator
+  scored, checked against the sha256 in its ``artifacts.json``; ``scripts/gpu_policy_vault.sh restore``
+  puts kept policies back into a store), deterministic and sampled as in training.
 
 For each it reports the median d_state and its parts, the mean agreement at each ``--tau`` and the
 ``tau_distance`` at which the median step would earn agreement 0.5 (``median d / ln 2``). It also
@@ -46,6 +50,28 @@ def _parts(reward, q, qd, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx, w):
     """(w_pos d_pos, w_vel d_vel, w_rot d_rot) of Eq. 18, each from sdo.reward.state_distance."""
     return tuple(reward.state_distance(q, qd, q_hat, qd_hat, s_q, s_qd, pos_idx, quat_idx,
                                        tuple(w[i] if j == i else 0.0 for j in range(3))) for i in range(3))
+
+
+def _policy_file(run_dir: Path) -> tuple[Path, bytes]:
+    """(run_dir, the bytes of its artifacts/policy.msgpack), verified against its artifacts.json's sha256;
+    a clear error and exit code 2 if anything is missing or does not match."""
+    import hashlib  # noqa: PLC0415
+
+    pol, man = run_dir / "artifacts" / "policy.msgpack", run_dir / "artifacts.json"
+    for f in (run_dir / "config.json", man, pol):
+        if not f.is_file():
+            print(f"error: --policy: {f}: no such file", file=sys.stderr)
+            raise SystemExit(2)
+    try:
+        want = json.loads(man.read_text())["policy.msgpack"]["sha256"]
+    except (ValueError, KeyError, TypeError):
+        print(f"error: --policy: {man}: no sha256 for policy.msgpack", file=sys.stderr)
+        raise SystemExit(2)
+    blob = pol.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != want:
+        print(f"error: --policy: {pol}: sha256 is not the one {man} records", file=sys.stderr)
+        raise SystemExit(2)
+    return run_dir, blob
 
 
 def summarize(name: str, d_pos, d_vel, d_rot, a_env, taus, tau_run, vel_dof=None, dof_names=None,
@@ -100,6 +126,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--calibration", required=True, type=Path, help="a calibration run's folder in a run store")
     ap.add_argument("--checkpoint", nargs="*", default=[], type=Path, help="control runs' folders (newest checkpoint)")
+    ap.add_argument("--policy", nargs="*", default=[], type=Path,
+                    help="finished control runs' folders (their artifacts/policy.msgpack, sha256-checked)")
     ap.add_argument("--envs", type=int, default=32)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
@@ -134,6 +162,7 @@ def main(argv=None) -> dict:
     if not (cal / "config.json").is_file():
         print(f"error: --calibration: {cal}/config.json: no such file", file=sys.stderr)
         raise SystemExit(2)
+    policies = [_policy_file(r) for r in a.policy]  # each checked before any rollout
 
     import jax
     import jax.numpy as jnp
@@ -237,6 +266,7 @@ def main(argv=None) -> dict:
             rows.append(summarize(label, **rollout(pol, sd), taus=taus, tau_run=sdo_cfg.tau_distance, dof_names=dof_names))
             print(f"{label}: median d_state {rows[-1]['median_d_state']:.3f}", flush=True)
 
+    learned = []  # (run folder, update, actor, obs stats, PPOConfig) of every --checkpoint and --policy
     for run_dir in a.checkpoint:
         cfg = json.loads((run_dir / "config.json").read_text())["config"]
         ppo = PPOConfig(**cfg["ppo"])
@@ -270,6 +300,26 @@ def main(argv=None) -> dict:
             if x.shape != t.shape:
                 raise SystemExit(f"error: --checkpoint {run_dir}: a leaf is {x.shape}, expected {t.shape}")
 
+        learned.append((run_dir, step, actor, stats, ppo))
+
+    from sdo.control.checkpoint import load_policy  # noqa: PLC0415
+
+    for run_dir, blob in policies:
+        cfg = json.loads((run_dir / "config.json").read_text())["config"]
+        ppo = PPOConfig(**cfg["ppo"])
+        try:
+            actor, stats, settings = load_policy(blob, str(run_dir / "artifacts" / "policy.msgpack"))
+        except ValueError as e:
+            print(f"error: --policy: {e}", file=sys.stderr)
+            raise SystemExit(2)
+        if settings["hidden"] != list(ppo.hidden) or settings["activation"] != ppo.activation:
+            print(f"error: --policy {run_dir}: the policy's network ({settings['hidden']}, "
+                  f"{settings['activation']}) is not its run's config's", file=sys.stderr)
+            raise SystemExit(2)
+        # a finished run trained all its updates (PPO trains whole updates of num_envs * num_steps)
+        learned.append((run_dir, ppo.total_timesteps // (ppo.num_envs * ppo.num_steps), actor, stats, ppo))
+
+    for run_dir, step, actor, stats, ppo in learned:
         def policy(s, actor=actor, stats=stats, ppo=ppo):
             obs = normalize_obs(stats, s.obs) if ppo.normalize_obs else s.obs
             return actor_mean(ppo, actor, obs)

@@ -86,3 +86,49 @@ def test_task_alignment_fields():
     flipped = probe.summarize("x", d_pos, z, z, None, [1.0], 1.0, mimic=mimic[::-1].copy())
     assert flipped["spearman_d_state_vs_mimic"] == pytest.approx(1.0)
     assert "per_env_mimic_return" not in flipped
+
+
+def _run_with_policy(tmp_path, blob: bytes, sha: str | None):
+    run = tmp_path / "run"
+    (run / "artifacts").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    (run / "artifacts" / "policy.msgpack").write_bytes(blob)
+    import hashlib
+    import json
+
+    man = {"policy.msgpack": {"sha256": sha if sha is not None else hashlib.sha256(blob).hexdigest()}}
+    (run / "artifacts.json").write_text(json.dumps(man))
+    return run
+
+
+def test_policy_file_is_verified_against_its_manifest(tmp_path, capsys):
+    run = _run_with_policy(tmp_path, b"policy bytes", None)
+    assert probe._policy_file(run) == (run, b"policy bytes")
+    # one changed byte: refused with one line naming the file, exit code 2
+    (run / "artifacts" / "policy.msgpack").write_bytes(b"policy bytez")
+    with pytest.raises(SystemExit) as e:
+        probe._policy_file(run)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "policy.msgpack" in err and "sha256" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("missing", ["config.json", "artifacts.json", "artifacts/policy.msgpack"])
+def test_policy_file_missing_parts_are_refused(tmp_path, capsys, missing):
+    run = _run_with_policy(tmp_path, b"x", None)
+    (run / missing).unlink()
+    with pytest.raises(SystemExit) as e:
+        probe._policy_file(run)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert missing.split("/")[-1] in err and len(err.strip().splitlines()) == 1
+
+
+def test_policy_option_is_checked_before_any_rollout(tmp_path, capsys):
+    cal = tmp_path / "cal"
+    cal.mkdir()
+    (cal / "config.json").write_text("{}")
+    with pytest.raises(SystemExit) as e:
+        probe.main(["--calibration", str(cal), "--policy", str(tmp_path / "nowhere")])
+    assert e.value.code == 2
+    assert "--policy" in capsys.readouterr().err
