@@ -8,7 +8,9 @@ noise, and the paired differences of the formal study are a few return points. T
 finished run of ``--stage`` whose ``policy.msgpack`` is in the store (unpack the policies archive of a
 GPU call over the store first) with ``--envs`` envs, the run's own env settings and priors, frozen
 observation statistics, deterministic actions and beta_eval = 0 -- the stage's evaluator except for
-the number of envs -- and, with ``--zero``, the zero-torque policy on the same starts. The starts are drawn from
+the number of envs -- and, with ``--zero``, the zero-torque policy on the same starts. ``--backend jax``
+steps MJX's JAX physics instead of the run's own (Warp's, for the GPU studies), so a CPU can re-run a
+GPU study's evaluator, and a reader sees whether a result holds on the other physics. The starts are drawn from
 ``PRNGKey(seed + --seed-offset)``, the same for the two conditions of a seed (as in the stage). It
 also re-runs the stage's own 32-env evaluation of each policy on this machine (``--check``), so a
 reader sees how close this machine's physics comes to the GPU's numbers in the store. The paired
@@ -69,6 +71,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed-offset", type=int, default=0)
     ap.add_argument("--check", action="store_true", help="also re-run the stage's own evaluator settings")
     ap.add_argument("--zero", action="store_true", help="also evaluate zero torque on the same starts")
+    ap.add_argument("--backend", choices=["jax", "warp"], default=None,
+                    help="step the physics with this backend instead of each run's own (jax: MJX's JAX "
+                         "physics, which runs on a CPU; the same model and solver settings)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--code", default=None,
                     help="a folder holding sdo/, or a sdo-*.tar.gz from scripts/study_code.sh: the study's "
@@ -128,6 +133,8 @@ def main(argv=None) -> dict:
     for r in runs:
         c = r["cfg"]
         run_cfg = typed_run_config(c["kind"], c["config"])
+        if args.backend is not None and (run_cfg.env.backend or "jax") != args.backend:  # None: the JAX physics
+            run_cfg = run_cfg.model_copy(update={"env": run_cfg.env.model_copy(update={"backend": args.backend})})
         refs = control_references(run_cfg.env.references, ds.roles, c["kind"])
         cal = args.store / c["inputs"]["calibration"][0] / "artifacts"
         sdo_cfg = run_cfg.sdo
@@ -149,6 +156,7 @@ def main(argv=None) -> dict:
         ev = evaluate(actor, stats, env, seed=seed, eval_cfg=big, **kw)
         ev0 = evaluate(zero, stats, env, seed=seed, eval_cfg=big, **kw) if args.zero else {}
         row = dict(key=r["key"], condition=c["condition"], seed=int(c["seed"]), eval_seed=seed,
+                   backend=run_cfg.env.backend or "jax", trained_backend=c["config"]["env"].get("backend") or "jax",
                    eval_return=ev["eval_return"], eval_episode_length=ev["eval_episode_length"],
                    eval_episodes=ev["eval_episodes"], zero_action_return=ev0.get("eval_return"),
                    zero_action_episode_length=ev0.get("eval_episode_length"),
@@ -174,6 +182,7 @@ def main(argv=None) -> dict:
         })
         paired = dict(fam.to_dict(), seeds=seeds)
     out = dict(stage=args.stage, code_version=cv, envs=args.envs, steps=args.steps, seed_offset=args.seed_offset,
+               backend=args.backend or "each run's own",
                device=f"{jax.devices()[0].platform}:{getattr(jax.devices()[0], 'device_kind', '')}",
                jax=jax.__version__, wall_s=time.perf_counter() - t0, runs=rows, paired=paired,
                measured_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))

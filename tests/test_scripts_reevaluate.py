@@ -163,3 +163,23 @@ def test_code_option_rejects_bad_input(tmp_path, what):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: --code:"), r.stderr
+
+
+def test_backend_option_steps_another_physics(tmp_path, monkeypatch):
+    """A run trained on Warp re-evaluated with --backend jax: the JAX physics' numbers, the same as for
+    a run whose own backend is jax, and each row says which backend stepped it and which trained it."""
+    monkeypatch.setenv("SDO_CODE_VERSION", CV)
+    store, dataset = _store(tmp_path)
+    args = ["--store", str(store), "--dataset", str(dataset), "--stage", "validation", "--envs", "3",
+            "--steps", "40"]
+    own = reevaluate.main(args + ["--out", str(tmp_path / "own.json")])
+    cfg_p = store / "val0" / "config.json"
+    cfg = json.loads(cfg_p.read_text())
+    cfg["config"]["env"]["backend"] = "warp"
+    cfg_p.write_text(json.dumps(cfg))
+    other = reevaluate.main(args + ["--backend", "jax", "--out", str(tmp_path / "jax.json")])
+    (a,), (b,) = own["runs"], other["runs"]
+    assert (a["backend"], a["trained_backend"]) == ("jax", "jax")
+    assert (b["backend"], b["trained_backend"]) == ("jax", "warp")
+    assert b["eval_return"] == a["eval_return"] and b["eval_episode_length"] == a["eval_episode_length"]
+    assert other["backend"] == "jax" and own["backend"] == "each run's own"
