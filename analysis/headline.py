@@ -121,10 +121,37 @@ def formal_stages(runs: pd.DataFrame | None, stages: pd.DataFrame | None = None)
     return sorted(found, key=lambda s: (s != "formal", pos.get(s, len(pos)), s))
 
 
-def _paired_line(rows: pd.DataFrame, stage: str, source: Mapping[str, Any] | None) -> tuple[str, int]:
+def stage_progress(stages: pd.DataFrame | None, stage: str) -> dict[str, Any] | None:
+    """How far ``stage`` of the plan is (its row of ``stages.csv``): ``status``, ``planned_runs``,
+    ``finished_runs`` and ``complete`` (every planned run finished); None where the plan has no row."""
+    if stages is None or not len(stages) or "stage" not in stages.columns:
+        return None
+    row = stages[stages["stage"].astype(str) == stage]
+    if not len(row):
+        return None
+    r = row.iloc[0]
+    planned, done = _num(r.get("runs")), _num(r.get("done"))
+    if planned is None or done is None:
+        return None
+    status = str(r.get("status", "?"))
+    return {"status": status, "planned_runs": int(planned), "finished_runs": int(done),
+            "complete": status == "done" and int(done) == int(planned)}
+
+
+def _interim(progress: Mapping[str, Any] | None) -> str:
+    """The words that mark a paired result of a stage whose planned runs are not all finished."""
+    if not progress or progress.get("complete"):
+        return ""
+    return (f" [interim: {progress['finished_runs']} of {progress['planned_runs']} planned runs finished, "
+            f"stage {progress['status']}; the registered test is the one at the full n]")
+
+
+def _paired_line(rows: pd.DataFrame, stage: str, source: Mapping[str, Any] | None,
+                 progress: Mapping[str, Any] | None = None) -> tuple[str, int]:
     """One stage's paired result line (sdo - baseline, eval return) and its number of pairs; ``source``
     is the report's paired statistics of that stage (``paired.json`` / ``paired_<stage>.json``), whose
-    CI and p are quoted when they are of the same pairs."""
+    CI and p are quoted when they are of the same pairs; ``progress`` (:func:`stage_progress`) marks the
+    line as interim while the stage's planned runs are not all finished."""
     got = _paired(rows) if len(rows) else None
     if got is None:
         label = "" if stage == "formal" else f" ({stage})"
@@ -147,7 +174,7 @@ def _paired_line(rows: pd.DataFrame, stage: str, source: Mapping[str, Any] | Non
     ln += f"; seeds up {int(np.sum(d > 0))}/{n_pairs}"
     if np.sum(d == 0):
         ln += f" ({int(np.sum(d == 0))} identical)"
-    return ln, n_pairs
+    return ln + _interim(progress), n_pairs
 
 
 def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
@@ -199,7 +226,7 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
     n_pairs = 0
     for stage in fstages or [fstage]:
         src = paired_stages[stage] if stage in paired_stages else (paired if stage == fstage else None)
-        ln, n = _paired_line(rows_of(stage), stage, src)
+        ln, n = _paired_line(rows_of(stage), stage, src, stage_progress(st, stage))
         if stage == fstage:
             n_pairs = n
         lines.append(ln)
@@ -234,6 +261,11 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
         bon = pd.to_numeric(sdo_runs["train_sdo_bonus_final"], errors="coerce").dropna().abs()
         if len(bon):
             ln = f"sdo bonus at the end of training: mean {bon.mean():.3g} per step over {len(bon)} sdo runs"
+            if "stage" in sdo_runs.columns and sdo_runs["stage"].nunique() > 1:
+                # stages of other settings (e.g. action noise) differ by orders of magnitude: never pooled
+                per = sdo_runs.assign(b=pd.to_numeric(sdo_runs["train_sdo_bonus_final"], errors="coerce").abs())
+                ln += " (" + "; ".join(f"{stg} {g['b'].mean():.3g} over {int(g['b'].notna().sum())}"
+                                       for stg, g in per.groupby("stage", sort=False) if g["b"].notna().any()) + ")"
             lines.append(ln)
             if bon.max() < BONUS_ZERO:
                 warnings.append(f"warning: the sdo bonus is numerically zero (< {BONUS_ZERO:g} per step): the sdo "

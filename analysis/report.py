@@ -35,7 +35,7 @@ import pandas as pd
 
 from analysis import figures as F
 from analysis import tables as T
-from analysis.headline import PAPER, build_headline, formal_stages, headline_html
+from analysis.headline import PAPER, build_headline, formal_stages, headline_html, stage_progress
 from analysis.stats import bootstrap_warning, compare_family, min_detectable_dz, n_required, paired_t_power
 from sdo.study import CONDITIONS
 
@@ -448,7 +448,8 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
                                        stage=formal_stage)
     artifacts += formal_artifacts
     T.atomic_write_text(out / "paired.json", _dump_json(paired))
-    sections = _formal_sections(runs, others, missing, n_boot=n_boot, seed=seed, alpha=alpha)
+    sections = _formal_sections(runs, others, missing, n_boot=n_boot, seed=seed, alpha=alpha,
+                                plan=tables.stages)
     for sec in sections:
         artifacts += sec.artifacts
     _write_section_json(out, sections)
@@ -773,9 +774,11 @@ def power_frame(pw: Mapping[str, Any]) -> pd.DataFrame:
 
 
 def _formal_sections(runs: pd.DataFrame, stages: Sequence[str], missing: list[str], *, n_boot: int,
-                     seed: int, alpha: float) -> list[_Section]:
+                     seed: int, alpha: float, plan: pd.DataFrame | None = None) -> list[_Section]:
     """One section per further formal-kind stage: Table 5 per metric, the family comparison (Holm and BH)
-    and the power of its paired t test."""
+    and the power of its paired t test. With ``plan`` (``stages.csv``), each ``paired_<stage>.json``
+    carries the stage's ``progress`` (planned and finished runs, ``complete``), so a comparison of a
+    stage still running reads as interim, not as its registered result."""
     out: list[_Section] = []
     taken = {"paired"}  # fig6_paired is the formal study's figure
     for stage in stages:
@@ -806,6 +809,12 @@ def _formal_sections(runs: pd.DataFrame, stages: Sequence[str], missing: list[st
                           "reason": f"no {stage} baseline/sdo pairs (see missing)"}
         else:
             paired = {"stage": stage, **paired, "available": True}
+            progress = stage_progress(plan, stage)
+            if progress is not None:
+                paired["progress"] = progress
+                if not progress["complete"]:
+                    missing.append(f"{stage} stage: interim comparison, {progress['finished_runs']} of "
+                                   f"{progress['planned_runs']} planned runs finished")
             prim = paired["comparisons"].get(PRIMARY)
             if prim is not None:
                 paired["power"] = power_summary(prim["n"], prim.get("dz"), alpha=alpha)

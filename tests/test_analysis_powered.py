@@ -308,3 +308,30 @@ def test_budget_warning_counts_whole_ppo_updates(steps, short):
     assert bool(budget) is short, h.warnings
     if short:
         assert "of the paper's 300M env-steps a run" in budget[0], budget
+
+
+def test_a_stage_still_running_reads_as_interim(tmp_path):
+    """A formal-kind stage whose planned runs are not all finished: its paired line and JSON say so, with
+    the plan's counts; once every planned run is done the marker goes."""
+    base = StudyTables(runs=synth_tables(0, n_formal=3).runs)
+    pw = powered_rows()
+    bonus = pd.Series(np.where(pw["condition"] == "sdo", 5e-3, 0.0))
+    pw = pw.assign(train_sdo_bonus_final=bonus)
+    other = powered_rows(n=4, seed=3, stage="powered_b").assign(
+        train_sdo_bonus_final=lambda d: np.where(d["condition"] == "sdo", 2e-6, 0.0))
+    plan = pd.DataFrame({"stage": ["powered", "powered_b"], "kind": ["formal", "formal"],
+                         "status": ["partial", "done"], "runs": [48, 8], "done": [2 * N_POWERED, 8]})
+    st = dataclasses.replace(with_powered(with_powered(base, pw), other), stages=plan)
+    res = build_report(st, tmp_path / "r", study="demo", provenance={}, n_boot=NB)
+    p = json.loads((res.out_dir / "paired_powered.json").read_text())
+    assert p["progress"] == {"status": "partial", "planned_runs": 48, "finished_runs": 32, "complete": False}
+    assert json.loads((res.out_dir / "paired_powered_b.json").read_text())["progress"]["complete"] is True
+    ln = next(x for x in res.headline.lines if x.startswith("paired result (powered, "))
+    assert ln.endswith("[interim: 32 of 48 planned runs finished, stage partial; the registered test is the one "
+                       "at the full n]")
+    ln_b = next(x for x in res.headline.lines if x.startswith("paired result (powered_b, "))
+    assert "interim" not in ln_b
+    assert any("powered stage: interim comparison, 32 of 48" in m for m in res.missing)
+    # the bonus is given per stage, never only pooled over stages of other settings
+    bon = next(x for x in res.headline.lines if x.startswith("sdo bonus at the end of training"))
+    assert "powered 0.005 over 16" in bon and "powered_b 2e-06 over 4" in bon
