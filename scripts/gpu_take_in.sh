@@ -61,6 +61,9 @@ if [ -n "$parts" ]; then
 fi
 mkdir -p "$parent/runs" gpu_policies "gpu_calls/$name" gpu_ckpt gpu_store
 tar -xzf "$from/store.tar.gz" -C "$parent"
+# a stage killed at its grace (SIGKILL) leaves the driver's stop request, runs/.stop, in the call's store:
+# process state, not a result (the next `sdo-run` clears it on start), so it is neither kept nor carried
+rm -f "$parent/runs/.stop"
 if [ -f "$pol" ]; then
   cp "$pol" "gpu_policies/$name.tar.gz.tmp" && mv "gpu_policies/$name.tar.gz.tmp" "gpu_policies/$name.tar.gz"
   tar -xzf "$pol" -C "$parent"
@@ -90,7 +93,7 @@ for art in sorted(src.glob("*/artifacts.json")):
         d.mkdir(parents=True)
         (d / "pruned.json").write_text(json.dumps({"policy.msgpack": meta["sha256"]}, indent=1) + "\n")
 PY
-  local ex=(--exclude='*/checkpoints/*' --exclude='.quarantine' --exclude='pruned.json')
+  local ex=(--exclude='*/checkpoints/*' --exclude='.quarantine' --exclude='pruned.json' --exclude='runs/.stop')
   for e in "$@"; do ex+=(--exclude="$e"); done
   (cd "$parent" && tar "${ex[@]}" -cf "$out.tar" runs) \
     && { [ ! -d "$marks/runs" ] || tar -rf "$out.tar" -C "$marks" runs; } \

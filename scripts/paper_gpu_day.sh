@@ -13,7 +13,8 @@
 # 5. the newest compile cache kept in the history (scripts/gpu_compile_cache.sh keep), to gpu_cache/;
 # 6. RESUME=1: the newest checkpoint set kept in the history (scripts/gpu_ckpt_vault.sh), to
 #    gpu_ckpt_a/, gpu_ckpt_b/, ..., for a stage too long for one day.
-# It prints the day's device calls at the end, in order, each with its carry and command (the first
+# It prints the day's device calls at the end, in order, each with its carry and command (the stage
+# call short, DEADLINE_S of DAY_DEADLINE_S, default 270 s, and repeated; the first
 # also takes the smallest checkpoint folder and warp chunk where they fit). PREP_DEVICE=0 leaves out
 # the wheels and warp (step 4's last two parts).
 set -euo pipefail
@@ -142,10 +143,16 @@ for d in $ckpts; do
   inlist "$d" "${first[@]}" && continue
   printf '  %s. carry ["%s"]  mkdir -p /root/stage && cp %s/ckpt.part.* /root/stage/\n' "$n" "$d" "$d"; n=$((n + 1))
 done
-ck=; [ -z "$ckpts" ] || ck="CKPT=1 "
+# Short stage calls, one after another on the warm machine (2026-12-24: four calls of DEADLINE_S
+# 270-355 trained 32 runs; before that, three 510 s calls in a row were taken back and lost whole,
+# since a call's files come back only when it ends). Each call goes on from the warm machine's store and
+# checkpoints, so a takeback loses one short call; CKPT=1 brings every checkpoint back with it.
+dl=${DAY_DEADLINE_S:-270}
 cat <<TXT
-  $n. carry ["gpu_store", "gpu_code"], timeout_s 600
-     ${ck}SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=510 GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
+  $n. carry ["gpu_store", "gpu_code"], timeout_s $((dl + 90))
+     CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
+     again at once, the same, while the allowance holds its timeout and ~60 s more (each call takes in a
+     group the one before left at a checkpoint); after any call whose wall.txt names parts left, at once:
+     bash scripts/gpu_ckpt_rest.sh (nothing carried)
 TXT
-[ -z "$ckpts" ] || echo "     then, on the same warm machine at once, if its wall.txt names parts left: bash scripts/gpu_ckpt_rest.sh (nothing carried)"
-echo "then after each call: ${ck:+REST=FILES_AT_OF_REST }KEEP=$STORE bash scripts/gpu_take_in.sh FILES_AT $parent CALL_NAME"
+echo "then after each call: REST=FILES_AT_OF_REST (if one was made) KEEP=$STORE bash scripts/gpu_take_in.sh FILES_AT $parent CALL_NAME"

@@ -322,3 +322,22 @@ def test_checkpoints_come_back_for_unfinished_runs_only(tmp_path):
     with tarfile.open(Path(env["OUT"]) / "logs.tar.gz") as t:
         listed = t.extractfile("./ckpt.list").read().decode().split()
     assert listed == ["runs/half/checkpoints/ckpt-000000000020.bin"], r.stdout + r.stderr
+
+
+def test_a_stop_request_left_by_a_killed_stage_is_not_kept(tmp_path):
+    # a stage killed at its grace leaves runs/.stop (the driver's stop request) in the call's store
+    # (2026-12-24, call 26): it is process state, so neither the local, the carried nor the kept store has it
+    src = tmp_path / "call"
+    src.mkdir()
+    _tgz(src / "store.tar.gz", {"runs/abc/status.json": b'{"status": "running"}', "runs/.stop": b"4556"})
+    local = tmp_path / "local"
+    (local / "runs").mkdir(parents=True)
+    work = tmp_path / "repo"
+    (work / "reports").mkdir(parents=True)
+    r = _run(work, str(src), str(local), "c26", env={"KEEP": "reports/store.tar.gz"})
+    assert r.returncode == 0, r.stderr
+    assert (local / "runs" / "abc" / "status.json").is_file() and not (local / "runs" / ".stop").exists()
+    for f in (work / "gpu_store" / "store.tar.gz", work / "reports" / "store.tar.gz"):
+        with tarfile.open(f) as t:
+            names = set(t.getnames())
+        assert "runs/abc/status.json" in names and "runs/.stop" not in names, f
