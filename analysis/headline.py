@@ -263,9 +263,8 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
             ln = f"sdo bonus at the end of training: mean {bon.mean():.3g} per step over {len(bon)} sdo runs"
             if "stage" in sdo_runs.columns and sdo_runs["stage"].nunique() > 1:
                 # stages of other settings (e.g. action noise) differ by orders of magnitude: never pooled
-                per = sdo_runs.assign(b=pd.to_numeric(sdo_runs["train_sdo_bonus_final"], errors="coerce").abs())
-                ln += " (" + "; ".join(f"{stg} {g['b'].mean():.3g} over {int(g['b'].notna().sum())}"
-                                       for stg, g in per.groupby("stage", sort=False) if g["b"].notna().any()) + ")"
+                by = bon.groupby(sdo_runs.loc[bon.index, "stage"], sort=False)
+                ln += " (" + "; ".join(f"{stg} {b.mean():.3g} over {len(b)}" for stg, b in by) + ")"
             lines.append(ln)
             if bon.max() < BONUS_ZERO:
                 warnings.append(f"warning: the sdo bonus is numerically zero (< {BONUS_ZERO:g} per step): the sdo "
