@@ -112,6 +112,17 @@ if [ "${RESUME:-0}" = 1 ]; then
   bash scripts/gpu_ckpt_vault.sh restore > /dev/null || exit 2
   ckpts=$(ls -d gpu_ckpt_[a-z] | sort)
 fi
+# RESUME=1 and a pinned sdo/ without pruned.json (d3be9ec): the carried store holds no policy, so the
+# resumed stage's finished runs need theirs carried, or gpu_call.sh refuses the stage (2026-12-24
+# 15:05, at once on a fresh machine: the day before's had kept them). scripts/resume_policies.py packs
+# them from the policy vault into gpu_pol_a/, gpu_pol_b/, ...; each gets a carry call to
+# /root/stage/pol/, and the stage call copies them to gpu_policies/ first. RESUME_STAGES=a,b names the
+# resumed stages (default: those with a run not done).
+pols=
+rm -rf gpu_pol_[a-z]
+if [ "${RESUME:-0}" = 1 ] && ! tar -xzOf "$code" sdo/orchestrate/store.py 2>/dev/null | grep -q pruned; then
+  pols=$(python3 scripts/resume_policies.py "$parent/runs" "${tree:-0}" "${RESUME_STAGES:-}") || exit 2
+fi
 # the day's calls, in order: the wheels first (the second set's check imports mujoco), then one call a
 # folder; the first call also takes the smallest checkpoint folder and the smallest warp chunk where
 # they fit beside .whl_a (2026-12-22: ten calls instead of twelve)
@@ -143,6 +154,10 @@ for d in $ckpts; do
   inlist "$d" "${first[@]}" && continue
   printf '  %s. carry ["%s"]  mkdir -p /root/stage && cp %s/ckpt.part.* /root/stage/\n' "$n" "$d" "$d"; n=$((n + 1))
 done
+for d in $pols; do
+  printf '  %s. carry ["%s"]  mkdir -p /root/stage/pol && cp %s/pol.tar.gz /root/stage/pol/%s.tar.gz\n' "$n" "$d" "$d" "$d"; n=$((n + 1))
+done
+pre=; [ -z "$pols" ] || pre="mkdir -p gpu_policies && cp /root/stage/pol/*.tar.gz gpu_policies/ && "
 # Short stage calls, one after another on the warm machine (2026-12-24: four calls of DEADLINE_S
 # 270-355 trained 32 runs; before that, three 510 s calls in a row were taken back and lost whole,
 # since a call's files come back only when it ends). Each call goes on from the warm machine's store and
@@ -150,7 +165,7 @@ done
 dl=${DAY_DEADLINE_S:-270}
 cat <<TXT
   $n. carry ["gpu_store", "gpu_code"], timeout_s $((dl + 90))
-     CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
+     ${pre}CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
      again at once, the same, while the allowance holds its timeout and ~60 s more (each call takes in a
      group the one before left at a checkpoint); after any call whose wall.txt names parts left, at once:
      bash scripts/gpu_ckpt_rest.sh (nothing carried)
