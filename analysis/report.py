@@ -283,7 +283,10 @@ def _check_rows(rows: pd.DataFrame, kind: str, missing: list[str]) -> pd.DataFra
                 st = f"{st}, no eval_return"
             desc.append(f"{_run_name(r)} ({st})")
         more = f", ... (+{len(bad) - 8})" if len(bad) > 8 else ""
-        missing.append(f"{kind} stage: {len(bad)} of {len(rows)} runs not finished: " + ", ".join(desc) + more)
+        # several stages of this kind (validation_live and validation): say whose runs these are
+        names = list(dict.fromkeys(rows["stage"].astype(str))) if "stage" in rows.columns else []
+        what = f"{kind} stages ({', '.join(names)})" if len(names) > 1 else f"{kind} stage"
+        missing.append(f"{what}: {len(bad)} of {len(rows)} runs not finished: " + ", ".join(desc) + more)
     done = rows[ok]
     if done.empty:
         missing.append(f"{kind} stage: no finished runs")

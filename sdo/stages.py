@@ -319,6 +319,12 @@ def sdo_params_for(ctx: RunContext):
     return SDOParams.from_config(SDOConfig(**vals)), vals
 
 
+def _last_logged(c) -> dict:
+    """The metrics the run logged at its highest update ({} if none)."""
+    rows = c.rundir.read_metrics() if c.rundir is not None else []
+    return max(rows, key=lambda m: m.get("step", -1)) if rows else {}
+
+
 def _device() -> str:
     import jax  # local: keeps JAX out of the driver
 
@@ -433,7 +439,9 @@ def _control_group(ctxs: list[RunContext]) -> list:
         ev0 = evaluate(zero_actor, stats, env, env_params=env.params, seed=c.seed, activation=ppo.activation,
                        normalize=ppo.normalize_obs, eval_cfg=c.cfg.eval)
         c.write_artifact("policy.msgpack", serialize_policy(actor, stats, ppo))
-        last = res.metrics[i][-1] if res.metrics[i] else {}
+        # the last update's training metrics; a run resumed at its last update trained none in this
+        # process, so they are the last ones its earlier process logged
+        last = res.metrics[i][-1] if res.metrics[i] else _last_logged(c)
         out = dict(ev)
         out.update(zero_action_return=ev0["eval_return"], zero_action_episode_length=ev0["eval_episode_length"])
         out.update(total_timesteps=int(total * ppo.num_envs * ppo.num_steps), updates=int(total),

@@ -38,6 +38,7 @@ def _checkout(tmp: Path) -> Path:
     repo = tmp / "repo"
     (repo / "scripts").mkdir(parents=True)
     shutil.copy(ROOT / "scripts" / "paper_gpu_day.sh", repo / "scripts")
+    shutil.copy(ROOT / "scripts" / "resume_policies.py", repo / "scripts")
     shutil.copytree(ROOT / "experiments", repo / "experiments")
     (repo / "data").mkdir()
     (repo / "data" / "dataset.npz").symlink_to(ROOT / "data" / "dataset.npz")  # the data stage's from_file
@@ -269,8 +270,10 @@ def test_a_resumed_day_lists_every_checkpoint_carry_and_the_stage_call_restores_
                           capture_output=True, text=True, timeout=60)
     assert kept.returncode == 0, kept.stderr
     shutil.rmtree(repo / "gpu_ckpt")
+    # the resumed stage named, one with no finished run: no policy is carried (tests/test_resume_policies.py)
     ok = subprocess.run(["bash", str(repo / "scripts" / "paper_gpu_day.sh"), str(tmp_path / "p")], cwd=repo,
-                        env={**env, "RESUME": "1"}, capture_output=True, text=True, timeout=600)
+                        env={**env, "RESUME": "1", "RESUME_STAGES": "formal"}, capture_output=True, text=True,
+                        timeout=600)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     folders = sorted(p.name for p in repo.glob("gpu_ckpt_*"))
     assert b"".join(p.read_bytes() for p in sorted(repo.glob("gpu_ckpt_*/ckpt.part.*"))) == raw
@@ -280,3 +283,4 @@ def test_a_resumed_day_lists_every_checkpoint_carry_and_the_stage_call_restores_
     assert f'"{smallest}"' in first and f"cp {smallest}/ckpt.part.* " in first, first
     assert _carried_once(ok.stdout, [*folders, ".stage0", ".stage1", ".stage2"]), ok.stdout
     assert "CKPT=1 SKIP_INSTALL=1" in ok.stdout and "gpu_ckpt_rest.sh" in ok.stdout
+    assert "gpu_pol_" not in ok.stdout and "/root/stage/pol" not in ok.stdout

@@ -40,6 +40,10 @@ def _versions() -> dict[str, str | None]:
     return out
 
 
+# results.json's final training metrics and the logged metric each is the last update's value of
+FINAL_METRICS = {"train_mimic_return_final": "train/mimic_return", "train_sdo_bonus_final": "train/sdo_bonus"}
+
+
 def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
     rows, curves, extra = [], [], {"devices": set(), "calibration": None, "stages": {}}
     for sp in plan.stages.values():
@@ -54,12 +58,22 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
             row.update({k: sdo.get(k) for k in SWEPT})
             row["ungated"] = bool(sdo.get("ungated", False))
             res = store.run(r.key).results() if r.key else None
+            logged = store.run(r.key).read_metrics() if r.key else []
             if res:
                 for k in ("total_timesteps", "eval_return", "eval_episode_length", "eval_episodes",
                           "zero_action_return", "zero_action_episode_length",
                           "train_mimic_return_final", "train_sdo_bonus_final", "wall_s", "sps", "device"):
                     if k in res:
                         row[k] = res[k]
+                # a run resumed at its last update trains nothing in its last process, whose results then
+                # hold no final training metric (2026-12-24: 8 of 24 powered_std05 sdo runs): the last
+                # logged update is that metric, as it is for every run trained in one go
+                if logged and res.get("updates") is not None:
+                    last = max(logged, key=lambda m: m.get("step", -1))
+                    if last.get("step") == res["updates"]:
+                        for k, name in FINAL_METRICS.items():
+                            if row.get(k) is None and isinstance(last.get(name), (int, float)):
+                                row[k] = float(last[name])
                 if res.get("device"):
                     extra["devices"].add(str(res["device"]))
                 if store.run(r.key).state() == "done":  # what ran where, per stage (the report's provenance)
@@ -76,7 +90,7 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
                         st["total_timesteps"].add(int(res["total_timesteps"]))
             rows.append(row)
             if r.key:
-                for m in store.run(r.key).read_metrics():
+                for m in logged:
                     x = m.get("train/env_steps", m.get("step"))  # against environment steps where known
                     for name, v in m.items():
                         if name.startswith("train/") and name not in ("train/env_steps", "train/update") \
