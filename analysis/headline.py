@@ -18,6 +18,8 @@ import pandas as pd
 from scipy import stats
 
 from analysis.stats import min_detectable_dz
+from analysis.validation import sweep_summary
+from sdo.study import SWEPT  # the swept SDO fields' names (a tuple; no engine import)
 
 # What the paper reports for its formal study (Sec. 5.3, Table 5): the budget and the effect it found.
 PAPER = {"total_timesteps": 300_000_000, "seeds": 5, "mean_diff": 0.4795, "relative_pct": 2.92, "dz": 1.381,
@@ -231,6 +233,16 @@ def build_headline(tables, study: str, paired: Mapping[str, Any] | None = None,
             n_pairs = n
         lines.append(ln)
         per_stage.setdefault(stage, []).append(ln)
+
+    # ---- can each validation sweep choose? its cells against seed noise (analysis.validation)
+    if len(runs) and {"stage", "kind"} <= set(runs.columns):
+        for stage, g in runs[runs["kind"] == "validation"].groupby("stage", sort=False):
+            params = [p for p in SWEPT if p in g.columns]
+            if not params or g[params].drop_duplicates().shape[0] < 2:
+                continue
+            ln = sweep_summary(g, params, stage=str(stage)).summary()
+            lines.append(ln)
+            per_stage.setdefault(str(stage), []).append(ln)
 
     # ---- policies against zero torque, per stage and condition
     zparts = []

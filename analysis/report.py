@@ -36,6 +36,7 @@ import pandas as pd
 from analysis import figures as F
 from analysis import tables as T
 from analysis.headline import PAPER, build_headline, formal_stages, headline_html, stage_progress
+from analysis.validation import cells_frame, sweep_summary
 from analysis.stats import bootstrap_warning, compare_family, min_detectable_dz, n_required, paired_t_power
 from sdo.study import CONDITIONS
 
@@ -436,6 +437,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
     # in this order on the page (and in ``missing``)
     artifacts: list[_Artifact] = []
     artifacts += _fig3_validation(tables, runs, missing)
+    artifacts += _table_validation_cells(runs)
     artifacts += _fig4_spearman(tables, missing)
     artifacts += _table_forecast_baselines(tables, missing)
     artifacts += _table_prior_sanity(tables, missing)
@@ -513,6 +515,29 @@ def _fig3_validation(tables: StudyTables, runs: pd.DataFrame, missing: list[str]
     return [_figure_artifact(
         "fig3_validation", "Fig. 3 — validation candidates", caption, inputs,
         lambda: F.fig_validation_candidates(val_in, lock, stage_locks=stage_locks or None))]
+
+
+def _table_validation_cells(runs: pd.DataFrame) -> list[_Artifact]:
+    """Per validation-kind stage of two cells or more: each cell's mean and t interval, the rule's pick,
+    and whether the cells differ by more than seed noise (analysis.validation)."""
+    if not len(runs) or not {"stage", "kind", "eval_return"} <= set(runs.columns):
+        return []
+    done = runs[(runs["kind"].astype(str) == "validation") & _is_complete(runs)]
+    out = []
+    for stage, g in done.groupby(done["stage"].astype(str), sort=False):
+        params = [p for p in F.SWEEP_PARAMS if p in g.columns]
+        if not params or g[params].drop_duplicates().shape[0] < 2:
+            continue
+        res = sweep_summary(g, params, stage=stage)
+        caption = (f"{res.summary()}. Each cell: seeds n, mean deterministic eval return, sample sd, "
+                   "95 % t interval of the mean (n ≥ 2); 'picked' is Sec. 4.3's rule (highest mean). The "
+                   "F and Kruskal-Wallis tests ask whether any cell differs from the others by more than "
+                   "its seeds do; the stability is the share of bootstrap resamples of each cell's seeds "
+                   "in which the rule picks the same cell.")
+        out.append(_table_artifact(f"table_validation_{_slug(stage)}", f"Validation cells ({stage})", caption,
+                                   cells_frame(res), {"mean": ".3f", "sd": ".3f", "ci_low": ".3f",
+                                                      "ci_high": ".3f"}))
+    return out
 
 
 def _stage_locks(tables: StudyTables, stages: set[str]) -> dict[str, dict]:

@@ -1,0 +1,161 @@
+"""Can a validation sweep choose? Its cells against seed noise (Sec. 4.3; issue 19, item 4).
+
+The paper's rule (Sec. 4.3, Fig. 3) locks the cell with the highest mean deterministic validation return
+over three seeds. That pick means something only where the cells differ by more than the seeds of one
+cell do. :func:`sweep_summary` gives, for one sweep (one validation-kind stage):
+
+* each cell's n, mean, sample sd and (1 - alpha) t interval of the mean (n >= 2);
+* the cell the rule picks (highest mean; on an exact tie the first in sorted parameter order, where
+  ``sdo.orchestrate.plan.select_best`` takes the first in grid order);
+* the pooled within-cell sd (the seed noise) beside the sd of the cell means;
+* a one-way ANOVA F test and a Kruskal-Wallis test of "all cells have the same mean return" over the
+  cells with at least two seeds (scipy.stats.f_oneway / kruskal);
+* the pick's stability: the share of seeded bootstrap resamples (each cell's seeds drawn with
+  replacement) in which the rule picks the same cell again. Near 1 the pick is robust to the seeds;
+  near 1 / number-of-cells it is a draw.
+
+Without two seeds in every cell, the intervals, tests and stability that need them are None. This
+module imports no JAX, so it runs on any results table.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+
+@dataclass(frozen=True)
+class CellStats:
+    params: dict
+    n: int
+    mean: float
+    sd: float | None
+    ci_low: float | None
+    ci_high: float | None
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    stage: str
+    cells: tuple[CellStats, ...]
+    picked: dict | None  # the rule's cell (its params)
+    picked_mean: float | None
+    seed_sd: float | None  # pooled within-cell sd over the cells with n >= 2
+    between_sd: float | None  # sd of the cell means (ddof 1)
+    anova_f: float | None
+    anova_p: float | None
+    kruskal_h: float | None
+    kruskal_p: float | None
+    pick_stability: float | None  # share of resamples picking the same cell
+    n_boot: int
+    alpha: float
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.cells)
+
+    @property
+    def n_replicated(self) -> int:
+        return sum(c.n >= 2 for c in self.cells)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["n_cells"], d["n_replicated"] = self.n_cells, self.n_replicated
+        return d
+
+    def summary(self) -> str:
+        """One line: how many cells, the noise against the spread, the test, the stability."""
+        seeds = sorted({c.n for c in self.cells})
+        parts = [f"{self.n_cells} cells ({'/'.join(map(str, seeds))} seed(s) a cell)"]
+        if self.between_sd is not None:
+            parts.append(f"sd of cell means {self.between_sd:.3g}")
+        if self.seed_sd is not None:
+            parts.append(f"seed sd within a cell {self.seed_sd:.3g}")
+        if self.anova_p is not None:
+            parts.append(f"one-way F p = {self.anova_p:.3g}, Kruskal-Wallis p = {self.kruskal_p:.3g}")
+        else:
+            parts.append("no test (fewer than two cells with two seeds)")
+        if self.pick_stability is not None:
+            parts.append(f"the pick recurs in {self.pick_stability * 100:.0f} % of seed resamples "
+                         f"(chance {100 / max(self.n_cells, 1):.0f} %)")
+        return f"validation cells ({self.stage}): " + "; ".join(parts)
+
+
+def _pick(means: Sequence[float]) -> int:
+    """Index of the highest mean; the first such cell on ties (np.argmax keeps the first)."""
+    return int(np.argmax(np.asarray(means, dtype=float)))
+
+
+def sweep_summary(rows: pd.DataFrame, params: Sequence[str], *, stage: str, value: str = "eval_return",
+                  alpha: float = 0.05, n_boot: int = 10_000, seed: int = 0) -> SweepResult:
+    """Cells of one sweep (``rows``: one row a finished run, ``params`` naming the cell) against seed noise."""
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha {alpha}: must be in (0, 1)")
+    if n_boot < 1:
+        raise ValueError(f"n_boot {n_boot}: must be at least 1")
+    missing = [p for p in (*params, value) if p not in rows.columns]
+    if missing:
+        raise ValueError(f"sweep {stage}: no column(s) {missing}")
+    d = rows.assign(**{value: pd.to_numeric(rows[value], errors="coerce")}).dropna(subset=[value])
+    # the store's row order changes nothing: cells in sorted parameter order, seeds in order within one
+    d = d.sort_values([*params, *(["seed"] if "seed" in d.columns else []), value], kind="stable")
+    groups: list[tuple[dict, np.ndarray]] = []
+    for key, g in d.groupby(list(params), sort=True, dropna=False):
+        key = key if isinstance(key, tuple) else (key,)
+        groups.append(({p: (None if (isinstance(v, float) and math.isnan(v)) else v)
+                        for p, v in zip(params, key)}, g[value].to_numpy(float)))
+    cells = []
+    for par, x in groups:
+        n = len(x)
+        sd = float(np.std(x, ddof=1)) if n >= 2 else None
+        if n >= 2:
+            half = float(stats.t.ppf(1 - alpha / 2, n - 1)) * sd / math.sqrt(n)
+            lo, hi = float(x.mean()) - half, float(x.mean()) + half
+        else:
+            lo = hi = None
+        cells.append(CellStats(par, n, float(x.mean()), sd, lo, hi))
+    if not cells:
+        return SweepResult(stage, (), None, None, None, None, None, None, None, None, None, n_boot, alpha)
+    means = [c.mean for c in cells]
+    best = _pick(means)
+    rep = [x for _, x in groups if len(x) >= 2]
+    seed_sd = None
+    if rep:
+        ss = sum(float(((x - x.mean()) ** 2).sum()) for x in rep)
+        seed_sd = math.sqrt(ss / sum(len(x) - 1 for x in rep))
+    between = float(np.std(means, ddof=1)) if len(means) >= 2 else None
+    f = fp = h = hp = None
+    if len(rep) >= 2:
+        if all(np.ptp(x) == 0 for x in rep):  # no within-cell spread: F is undefined
+            f = fp = None
+        else:
+            r = stats.f_oneway(*rep)
+            f, fp = float(r.statistic), float(r.pvalue)
+        pooled = np.concatenate(rep)
+        if np.ptp(pooled) > 0:
+            k = stats.kruskal(*rep)
+            h, hp = float(k.statistic), float(k.pvalue)
+    stability = None
+    if len(groups) >= 2 and all(len(x) >= 2 for _, x in groups):
+        rng = np.random.default_rng(seed)
+        boot = np.empty((n_boot, len(groups)))
+        for j, (_, x) in enumerate(groups):
+            idx = rng.integers(0, len(x), size=(n_boot, len(x)))
+            boot[:, j] = x[idx].mean(axis=1)
+        stability = float(np.mean(np.argmax(boot, axis=1) == best))
+    return SweepResult(stage, tuple(cells), cells[best].params, cells[best].mean, seed_sd, between,
+                       f, fp, h, hp, stability, n_boot, alpha)
+
+
+def cells_frame(res: SweepResult) -> pd.DataFrame:
+    """One row a cell (its params, n, mean, sd, CI, whether the rule picks it), best first."""
+    rows: list[dict[str, Any]] = []
+    for c in res.cells:
+        rows.append({"stage": res.stage, **c.params, "n": c.n, "mean": c.mean, "sd": c.sd,
+                     "ci_low": c.ci_low, "ci_high": c.ci_high, "picked": c.params == res.picked})
+    df = pd.DataFrame(rows)
+    return df.sort_values("mean", ascending=False, kind="stable").reset_index(drop=True) if len(df) else df

@@ -1,0 +1,80 @@
+"""analysis.validation: can a validation sweep choose? (Sec. 4.3; issue 19, item 4: cells that differ by
+more than seed noise, with their intervals shown)."""
+from types import SimpleNamespace as NS
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from analysis.headline import build_headline
+from analysis.validation import cells_frame, sweep_summary
+
+PARAMS = ["beta", "tau_distance"]
+
+
+def _rows(cells: dict[tuple, list[float]], stage="validation") -> pd.DataFrame:
+    out = []
+    for (beta, tau), xs in cells.items():
+        for seed, x in enumerate(xs):
+            out.append({"stage": stage, "kind": "validation", "condition": "sdo", "seed": seed, "status": "done",
+                        "beta": beta, "tau_distance": tau, "eval_return": x})
+    return pd.DataFrame(out)
+
+
+def test_cells_far_apart_are_told_apart_and_the_pick_is_stable():
+    cells = {(0.05, 4.0): [10.0, 11.0, 12.0], (0.05, 16.0): [20.0, 21.5, 19.0], (0.1, 4.0): [0.0, 1.0, -1.0]}
+    res = sweep_summary(_rows(cells), PARAMS, stage="validation")
+    assert res.picked == {"beta": 0.05, "tau_distance": 16.0} and res.picked_mean == pytest.approx(20.1666667)
+    f = stats.f_oneway(*[np.array(v) for v in cells.values()])
+    k = stats.kruskal(*[np.array(v) for v in cells.values()])
+    assert res.anova_f == pytest.approx(f.statistic) and res.anova_p == pytest.approx(f.pvalue) and res.anova_p < 1e-4
+    assert res.kruskal_p == pytest.approx(k.pvalue)
+    assert res.pick_stability == 1.0  # no resample of these seeds lets another cell win
+    c = res.cells[1]
+    lo, hi = stats.t.interval(0.95, 2, loc=np.mean(cells[(0.05, 16.0)]), scale=stats.sem(cells[(0.05, 16.0)]))
+    assert (c.ci_low, c.ci_high) == (pytest.approx(lo), pytest.approx(hi))
+    pooled = np.sqrt(np.mean([np.var(v, ddof=1) for v in cells.values()]))  # equal n: mean of variances
+    assert res.seed_sd == pytest.approx(pooled)
+    df = cells_frame(res)
+    assert list(df["mean"]) == sorted(df["mean"], reverse=True) and df["picked"].sum() == 1
+    assert bool(df.loc[0, "picked"]) and df.loc[0, "tau_distance"] == 16.0
+
+
+def test_cells_within_seed_noise_are_not_and_the_pick_is_near_a_draw():
+    rng = np.random.default_rng(3)
+    cells = {(b, t): list(rng.normal(45.0, 1.0, 3)) for b in (0.02, 0.05, 0.1) for t in (0.5, 1.0)}
+    res = sweep_summary(_rows(cells), PARAMS, stage="validation", n_boot=4000, seed=1)
+    assert res.anova_p > 0.05 and res.kruskal_p > 0.05
+    assert 1 / 6 <= res.pick_stability < 0.8
+    again = sweep_summary(_rows(cells).sample(frac=1.0, random_state=2), PARAMS, stage="validation",
+                          n_boot=4000, seed=1)
+    assert again == res  # seeded, and the rows' order changes nothing
+    assert "6 cells (3 seed(s) a cell)" in res.summary() and "chance 17 %" in res.summary()
+
+
+def test_one_seed_a_cell_gives_means_but_no_interval_test_or_stability():
+    cells = {(0.05, 0.5): [45.0], (0.05, 1.0): [47.0], (0.1, 1.0): [47.0]}
+    res = sweep_summary(_rows(cells), PARAMS, stage="validation")
+    assert res.picked == {"beta": 0.05, "tau_distance": 1.0}  # a tie: the first in sorted parameter order
+    assert all(c.sd is None and c.ci_low is None for c in res.cells)
+    assert res.anova_p is None and res.kruskal_p is None and res.pick_stability is None and res.seed_sd is None
+    assert res.between_sd == pytest.approx(np.std([45.0, 47.0, 47.0], ddof=1))
+    assert "no test" in res.summary()
+
+
+def test_bad_input_is_refused():
+    rows = _rows({(0.05, 4.0): [1.0, 2.0]})
+    with pytest.raises(ValueError, match="alpha"):
+        sweep_summary(rows, PARAMS, stage="v", alpha=1.5)
+    with pytest.raises(ValueError, match=r"no column\(s\) \['lambda_ref'\]"):
+        sweep_summary(rows, ["lambda_ref"], stage="v")
+
+
+def test_the_headline_says_whether_each_sweep_can_choose():
+    a = _rows({(0.05, 4.0): [46.0, 45.0, 47.0], (0.05, 16.0): [45.5, 44.0, 46.5]}, stage="validation_live")
+    b = _rows({(0.05, 0.5): [44.6], (0.1, 1.0): [47.1]}, stage="validation")
+    head = build_headline(NS(runs=pd.concat([a, b], ignore_index=True), stages=None), "t")
+    lines = [x for x in head.lines if x.startswith("validation cells")]
+    assert lines[0].startswith("validation cells (validation_live): 2 cells (3 seed(s) a cell)") and "F p =" in lines[0]
+    assert lines[1].startswith("validation cells (validation): 2 cells (1 seed(s) a cell)") and "no test" in lines[1]
