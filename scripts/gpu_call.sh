@@ -88,10 +88,14 @@ for t in gpu_policies/*.tar.gz; do [ -f "$t" ] && tar -xzf "$t" -C $STORE --skip
 ds_sha=$(sha256sum data/dataset.npz 2>/dev/null | cut -d' ' -f1)
 for d in $STORE/runs/*/; do
   if [ -f "$d/artifacts.json" ] && grep -q '"dataset.npz"' "$d/artifacts.json" && [ ! -f "$d/artifacts/dataset.npz" ]; then
+    staged="$STAGE/$(basename "$d").dataset.npz"  # carried by its own call (gpu_data/, paper_gpu_day.sh)
+    st_sha=; [ -f "$staged" ] && st_sha=$(sha256sum "$staged" | cut -d' ' -f1)
     if [ -n "$ds_sha" ] && grep -q "\"$ds_sha\"" "$d/artifacts.json"; then
       mkdir -p "$d/artifacts" && cp data/dataset.npz "$d/artifacts/dataset.npz"
+    elif [ -n "$st_sha" ] && grep -q "\"$st_sha\"" "$d/artifacts.json"; then
+      mkdir -p "$d/artifacts" && cp "$staged" "$d/artifacts/dataset.npz"
     else
-      echo "warning: $d: its dataset.npz is not data/dataset.npz (another sha256) and was not carried" | tee -a "$OUT/wall.txt"
+      echo "warning: $d: its dataset.npz is not data/dataset.npz (another sha256) and was not carried (gpu_data/)" | tee -a "$OUT/wall.txt"
     fi
   fi
 done

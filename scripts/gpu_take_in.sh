@@ -102,8 +102,16 @@ PY
   rm -rf "$marks" "$out.tar"
   return $rc
 }
-pack gpu_store/store.tar.gz policy.msgpack || { rm -f gpu_store/store.tar.gz.tmp; echo "error: gpu_store/store.tar.gz: could not write it" >&2; exit 2; }
+# the dataset travels in its own carry call (gpu_data/KEY.dataset.npz, scripts/paper_gpu_day.sh)
+pack gpu_store/store.tar.gz policy.msgpack dataset.npz || { rm -f gpu_store/store.tar.gz.tmp; echo "error: gpu_store/store.tar.gz: could not write it" >&2; exit 2; }
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
+mkdir -p gpu_data
+for d in "$parent"/runs/*/; do
+  if [ -f "$d/artifacts/dataset.npz" ]; then
+    f="gpu_data/$(basename "$d").dataset.npz"
+    cmp -s "$d/artifacts/dataset.npz" "$f" || { cp "$d/artifacts/dataset.npz" "$f.tmp" && mv "$f.tmp" "$f"; }
+  fi
+done
 if [ -n "${KEEP:-}" ]; then
   keep=$(realpath -m "$KEEP")
   pack "$keep" policy.msgpack dataset.npz || { rm -f "$keep.tmp"; echo "error: KEEP=$KEEP: could not write it" >&2; exit 2; }

@@ -59,8 +59,16 @@ for d in "$parent"/runs/*/; do
   fi
 done
 mkdir -p gpu_store
-(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='.quarantine' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
+# the dataset run's dataset.npz (13 MB) travels in a carry call of its own (gpu_data/KEY.dataset.npz to
+# /root/stage/, where gpu_call.sh takes it after checking its sha256): with it, gpu_store beside the
+# grown tree no longer fitted one call (2026-12-24: 66.6 MB)
+(cd "$parent" && tar --exclude='*/checkpoints/*' --exclude='policy.msgpack' --exclude='.quarantine' \
+  --exclude='*/artifacts/dataset.npz' -czf "$OLDPWD/gpu_store/store.tar.gz.tmp" runs)
 mv gpu_store/store.tar.gz.tmp gpu_store/store.tar.gz
+rm -rf gpu_data && mkdir -p gpu_data
+for d in "$parent"/runs/*/; do
+  if [ -f "$d/artifacts/dataset.npz" ]; then cp "$d/artifacts/dataset.npz" "gpu_data/$(basename "$d").dataset.npz"; fi
+done
 if [ "${PREP_DEVICE:-1}" = 1 ]; then  # PREP_DEVICE=0: steps 1-3 only (the tests)
   # every wheel gpu_call.sh imports (scripts/gpu_wheels.sh's set; the device's default set lacks the
   # spec's pydantic and pyyaml, which cost a warm machine on 2026-12-21). WHEELS_CMD: the tests' fetch
@@ -95,7 +103,7 @@ if [ "${PREP_DEVICE:-1}" = 1 ]; then  # PREP_DEVICE=0: steps 1-3 only (the tests
     bash scripts/gpu_compile_cache.sh restore > /dev/null || exit 2
     cache=gpu_cache
   fi
-  for carry in .whl_a .whl_b $stages $cache "gpu_store gpu_code"; do
+  for carry in .whl_a .whl_b $stages $cache gpu_data "gpu_store gpu_code"; do
     # shellcheck disable=SC2086
     bytes=$(( tree + $(du -cb $carry | tail -1 | cut -f1) ))
     if [ "$bytes" -gt "$limit" ]; then
@@ -157,6 +165,9 @@ done
 for d in $pols; do
   printf '  %s. carry ["%s"]  mkdir -p /root/stage/pol && cp %s/pol.tar.gz /root/stage/pol/%s.tar.gz\n' "$n" "$d" "$d" "$d"; n=$((n + 1))
 done
+if ls gpu_data/*.dataset.npz > /dev/null 2>&1; then
+  printf '  %s. carry ["gpu_data"]  mkdir -p /root/stage && cp gpu_data/*.dataset.npz /root/stage/\n' "$n"; n=$((n + 1))
+fi
 pre=; [ -z "$pols" ] || pre="mkdir -p gpu_policies && cp /root/stage/pol/*.tar.gz gpu_policies/ && "
 # Short stage calls, one after another on the warm machine (2026-12-24: four calls of DEADLINE_S
 # 270-355 trained 32 runs; before that, three 510 s calls in a row were taken back and lost whole,

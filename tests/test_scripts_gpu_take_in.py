@@ -112,10 +112,12 @@ def test_a_call_without_checkpoints_and_the_kept_store(tmp_path):
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in (work / "gpu_calls" / "c7").iterdir()) == ["gpu.txt", "wall.txt"]
     assert not list((work / "gpu_ckpt").iterdir())
-    with tarfile.open(work / "gpu_store" / "store.tar.gz") as t:  # what the next call carries: the dataset too
+    with tarfile.open(work / "gpu_store" / "store.tar.gz") as t:  # what the next call carries
         carried = set(t.getnames())
-    assert {"runs/abc/status.json", "runs/data1/artifacts/dataset.npz"} <= carried
-    assert not [n for n in carried if ".quarantine" in n]
+    assert "runs/abc/status.json" in carried
+    assert not [n for n in carried if ".quarantine" in n or n.endswith("dataset.npz")]
+    # the dataset goes in a carry call of its own (gpu_data/KEY.dataset.npz; gpu_call.sh checks its sha256)
+    assert (work / "gpu_data" / "data1.dataset.npz").read_bytes() == b"d" * 64
     with tarfile.open(work / "reports" / "store.tar.gz") as t:  # what is committed: no dataset, no policy
         names = set(t.getnames())
     assert {"runs/abc/status.json", "runs/data1/status.json"} <= names
@@ -341,3 +343,29 @@ def test_a_stop_request_left_by_a_killed_stage_is_not_kept(tmp_path):
         with tarfile.open(f) as t:
             names = set(t.getnames())
         assert "runs/abc/status.json" in names and "runs/.stop" not in names, f
+
+
+def test_the_dataset_carried_in_its_own_call_is_put_back_only_where_its_sha256_is_the_runs(tmp_path):
+    """gpu_store leaves the dataset run's dataset.npz out (13 MB; with it the store no longer fitted a
+    call beside the tree, 2026-12-24): its own carry call puts it in /root/stage as KEY.dataset.npz,
+    and gpu_call.sh copies it into the run only where its sha256 is the one artifacts.json records."""
+    import hashlib
+    repo, env = _fake_repo(tmp_path, pruned_aware=True)
+    good, other = b"the dataset" * 100, b"another dataset" * 100
+    sha = hashlib.sha256(good).hexdigest()
+    art = ('{"dataset.npz": {"sha256": "%s", "size": %d}}' % (sha, len(good))).encode()
+    (repo / "gpu_store").mkdir()
+    _tgz(repo / "gpu_store" / "store.tar.gz", {"runs/d1/status.json": b'{"status": "done"}',
+                                                 "runs/d1/artifacts.json": art,
+                                                 "runs/d2/status.json": b'{"status": "done"}',
+                                                 "runs/d2/artifacts.json": art})
+    stage = Path(env["STAGE_DIR"])
+    stage.mkdir(parents=True)
+    (stage / "d1.dataset.npz").write_bytes(good)
+    (stage / "d2.dataset.npz").write_bytes(other)  # not the file d2's artifacts.json names
+    r = subprocess.run(["bash", "scripts/gpu_call.sh", "-"], cwd=repo, capture_output=True, text=True,
+                       env=env, timeout=60)
+    store = Path(env["GPU_STORE_DIR"])
+    assert (store / "runs" / "d1" / "artifacts" / "dataset.npz").read_bytes() == good, r.stdout + r.stderr
+    assert not (store / "runs" / "d2" / "artifacts" / "dataset.npz").exists()
+    assert "runs/d2/: its dataset.npz is not data/dataset.npz" in r.stdout.replace("//", "/"), r.stdout

@@ -2,6 +2,7 @@
 code, is the store the GPU calls carry (the dataset run bit-identical, under the committed run keys)."""
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -75,10 +76,13 @@ def test_the_committed_store_rebuilds_under_its_keys(tmp_path):
         names = t.getnames()
     committed = tarfile.open(repo / "reports" / "paper_gpu" / "store.tar.gz").getnames()
     runs = {n.split("/")[1] for n in committed if n.count("/") >= 1 and n.split("/")[1] and n.split("/")[1] != ".lock"}
-    # the carried store holds the committed runs (no new key), the rebuilt dataset, no set-aside copy
+    # the carried store holds the committed runs (no new key), no set-aside copy; the rebuilt dataset
+    # travels on its own (gpu_data/KEY.dataset.npz), the file the store's dataset run records
     assert runs and runs == {n.split("/")[1] for n in names if n.count("/") >= 1 and n.split("/")[1] not in ("", ".lock")}
-    assert [n for n in names if n.endswith("artifacts/dataset.npz")]
-    assert not [n for n in names if ".quarantine" in n]
+    assert not [n for n in names if ".quarantine" in n or n.endswith("dataset.npz")]
+    (ds,) = list((repo / "gpu_data").glob("*.dataset.npz"))
+    art = json.loads((parent / "runs" / ds.name.split(".")[0] / "artifacts.json").read_text())
+    assert hashlib.sha256(ds.read_bytes()).hexdigest() == art["dataset.npz"]["sha256"]
     # a second day on the same store parent is refused: its runs would be overwritten
     again = _run(repo, parent)
     assert again.returncode == 2 and "already holds runs" in again.stderr
@@ -126,7 +130,7 @@ def test_a_day_without_the_specs_wheels_is_refused(tmp_path):
     the day is refused (naming them) when they are missing and cannot be fetched."""
     repo = _checkout(tmp_path)
     _pinned_code(repo / "gpu_code")
-    (repo / ".gitignore").write_text(".whl/\n.stage*/\ngpu_store/\ngpu_code/\n")
+    (repo / ".gitignore").write_text(".whl/\n.stage*/\ngpu_store/\ngpu_code/\ngpu_data/\n")
     _wheels(repo / ".whl", leave_out=("pydantic", "pyyaml"))
     _staged(repo)
     subprocess.run(["git", "init", "-q"], cwd=repo, check=True)
@@ -166,7 +170,7 @@ def test_warp_is_staged_in_chunks_that_fit_beside_the_tree(tmp_path):
     is staged in chunks as big as fit beside the tree; a tree that leaves too little is refused."""
     repo = _checkout(tmp_path)
     _pinned_code(repo / "gpu_code")
-    (repo / ".gitignore").write_text(".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\n")
+    (repo / ".gitignore").write_text(".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\ngpu_data/\n")
     _wheels(repo / ".whl")
     _staged(repo)
     (tmp_path / "stage.sh").write_text(FAKE_STAGE)
@@ -189,7 +193,8 @@ def test_warp_is_staged_in_chunks_that_fit_beside_the_tree(tmp_path):
     assert len(sizes) == 4 and sizes[0] < 28 * 1048576 and sum(sizes) == 83_000_000
     assert _carried_once(r.stdout, [".stage0", ".stage1", ".stage2", ".stage3"])
     assert '".stage3"' in next(ln for ln in r.stdout.splitlines() if ln.startswith("  1. carry"))  # the small one
-    assert '6. carry ["gpu_store", "gpu_code"]' in r.stdout, r.stdout
+    assert '6. carry ["gpu_data"]  mkdir -p /root/stage && cp gpu_data/*.dataset.npz /root/stage/' in r.stdout
+    assert '7. carry ["gpu_store", "gpu_code"]' in r.stdout, r.stdout
     with open(repo / "big.bin", "wb") as f:
         f.truncate(60_000_000)
     r = subprocess.run([*day, str(tmp_path / "p3")], cwd=repo, env=env, capture_output=True, text=True, timeout=600)
@@ -205,7 +210,7 @@ def _day_checkout(tmp: Path, script: str, ignored: str) -> tuple[Path, dict[str,
     shutil.copy(ROOT / "scripts" / "vault_lib.sh", repo / "scripts")
     shutil.copy(ROOT / "scripts" / "ckpt_lib.sh", repo / "scripts")
     _pinned_code(repo / "gpu_code")
-    (repo / ".gitignore").write_text(f".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\n{ignored}\n")
+    (repo / ".gitignore").write_text(f".whl/\n.whl_*/\n.stage*/\ngpu_store/\ngpu_code/\ngpu_data/\ngpu_pol_*/\n{ignored}\n")
     _wheels(repo / ".whl")
     _staged(repo)
     (tmp / "stage.sh").write_text(FAKE_STAGE)
@@ -238,8 +243,8 @@ def test_a_kept_compile_cache_is_restored_and_gets_its_own_carry_call(tmp_path):
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert (cache / "compile_cache.tar.gz").read_bytes() == packed
     assert '5. carry ["gpu_cache"]  bash scripts/gpu_compile_cache.sh unpack' in ok.stdout, ok.stdout
-    assert '6. carry ["gpu_store", "gpu_code"]' in ok.stdout
-    assert _carried_once(ok.stdout, [".stage0", ".stage1", ".stage2", "gpu_cache"])
+    assert '7. carry ["gpu_store", "gpu_code"]' in ok.stdout
+    assert _carried_once(ok.stdout, [".stage0", ".stage1", ".stage2", "gpu_cache", "gpu_data"])
     man = repo / "reports" / "paper_gpu" / "cache_vault.json"
     m = json.loads(man.read_text())
     m["kept"][-1]["sha256"] = "0" * 64
