@@ -40,7 +40,7 @@ def _versions() -> dict[str, str | None]:
     return out
 
 
-# results.json's final training metrics and the logged metric each is the last update's value of
+# each final training metric of results.json, and the logged metric it is the last update's value of
 FINAL_METRICS = {"train_mimic_return_final": "train/mimic_return", "train_sdo_bonus_final": "train/sdo_bonus"}
 
 
