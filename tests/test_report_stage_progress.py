@@ -39,3 +39,23 @@ def test_stage_rows_report_the_env_steps_unfinished_runs_logged(tmp_path):
     assert line.startswith("formal_live todo (1/5 runs, ") and \
         line.endswith(", 17 % of the unfinished runs' env-steps logged)"), line
     assert _stage_line(rows[1]) == "diagnostic todo (0/1 runs)"
+
+
+def test_stage_line_says_when_resumed_runs_fall_outside_the_wall(tmp_path):
+    # the store keeps a run's last start only: a stage whose runs resumed has a window that misses
+    # their earlier processes, and its line says so and how many
+    store = RunStore(tmp_path / "runs")
+    once, again = store.run("aaaa"), store.run("bbbb")
+    once.set_status("running", resumed_from=None)
+    once.set_status("done")
+    again.set_status("running", resumed_from=None)
+    again.set_status("partial", reason="interrupted")
+    again.set_status("running", resumed_from=30)
+    again.set_status("done")
+    sp = NS(name="validation", kind="validation", status="todo", lock=None,
+            runs=[_run("aaaa", "done"), _run("bbbb", "done")])
+    fresh = NS(name="formal", kind="formal", status="done", lock=None, runs=[_run("aaaa", "done")])
+    rows = stage_rows(NS(stages={"validation": sp, "formal": fresh}), store)
+    assert rows[0]["resumed"] == 1 and rows[1]["resumed"] == 0
+    assert "; 1 runs resumed, their earlier processes uncounted" in _stage_line(rows[0])
+    assert "resumed" not in _stage_line(rows[1]) and rows[1]["wall_s"] is not None

@@ -152,13 +152,18 @@ def _logged_steps(sp, store: RunStore) -> tuple[float, float]:
 
 def stage_rows(plan, store: RunStore) -> list[dict]:
     """One row per stage: what finished, the locked values, the stage's wall time (from the first
-    run's start to the last run's end, as the store recorded them) and, for its unfinished runs, the
+    run's start to the last run's end, as the store recorded them; a resumed run's recorded start is its
+    last process's, so ``resumed`` counts the runs for which the window misses earlier processes) and, for its unfinished runs, the
     env-steps their training logged against those planned (``logged_steps`` / ``planned_steps``)."""
     out = []
     for sp in plan.stages.values():
         c: dict[str, int] = {}
+        resumed = 0  # runs whose recorded start is that of a later process (a resume), not their first
         for r in sp.runs:
             c[r.status] = c.get(r.status, 0) + 1
+            st = (store.run(r.key).status() or {}) if r.key else {}
+            if st.get("resumed_from") is not None or int(st.get("attempts", 1) or 1) > 1:
+                resumed += 1
         logged, planned = _logged_steps(sp, store)
         t0, t1 = stage_window(sp, store)
         locked = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
@@ -166,6 +171,7 @@ def stage_rows(plan, store: RunStore) -> list[dict]:
         out.append({"stage": sp.name, "kind": sp.kind, "status": sp.status, "runs": len(sp.runs),
                     "done": c.get("done", 0), "failed": c.get("failed", 0), "locked": locked,
                     "wall_s": round(t1 - t0, 1) if t0 is not None and t1 is not None else None,
+                    "resumed": resumed,
                     "logged_steps": logged if planned else None, "planned_steps": planned if planned else None})
     return out
 
