@@ -69,7 +69,7 @@ def _stage_line(row: Mapping[str, Any]) -> str:
         s += f", {wall:.0f} s"
         resumed = int(_num(row.get("resumed")) or 0)
         if resumed:  # the store keeps a resumed run's last start only: earlier processes fall outside
-            s += f" from the first recorded start to the last end; {resumed} runs resumed, their earlier processes uncounted"
+            s += f" wall, not counting the earlier processes of {resumed} resumed runs"
     logged, planned = _num(row.get("logged_steps")), _num(row.get("planned_steps"))
     if logged and planned:
         s += f", {100 * logged / planned:.0f} % of the unfinished runs' env-steps logged"

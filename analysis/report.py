@@ -533,7 +533,9 @@ def _table_validation_cells(runs: pd.DataFrame) -> list[_Artifact]:
                    "95 % t interval of the mean (n ≥ 2); 'picked' is Sec. 4.3's rule (highest mean). The "
                    "F and Kruskal-Wallis tests ask whether any cell differs from the others by more than "
                    "its seeds do; the stability is the share of bootstrap resamples of each cell's seeds "
-                   "in which the rule picks the same cell.")
+                   "in which the rule picks the same cell, beside the same share with the returns dealt to "
+                   "the cells at random (the reference a pick by noise reaches; p: the share of such "
+                   "shuffles at least as stable).")
         out.append(_table_artifact(f"table_validation_{_slug(stage)}", f"Validation cells ({stage})", caption,
                                    cells_frame(res), {"mean": ".3f", "sd": ".3f", "ci_low": ".3f",
                                                       "ci_high": ".3f"}))

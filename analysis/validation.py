@@ -13,6 +13,12 @@ cell do. :func:`sweep_summary` gives, for one sweep (one validation-kind stage):
 * the pick's stability: the share of seeded bootstrap resamples (each cell's seeds drawn with
   replacement) in which the rule picks the same cell again. Near 1 the pick is robust to the seeds;
   near 1 / number-of-cells it is a draw.
+* that stability under shuffled cells: the same statistic where the seeds' returns are dealt to the
+  cells at random (cell sizes kept), so no cell is better than another. Picking the best observed cell
+  and resampling its own seeds favours it (the winner's curse; with two seeds a cell a resample has only
+  three outcomes), so 1 / number-of-cells is too low a reference: ``null_stability`` is the mean over
+  ``n_perm`` shuffles and ``stability_p`` the share of shuffles at least as stable as the real cells
+  (with the +1 correction of a permutation p-value).
 
 Without two seeds in every cell, the intervals, tests and stability that need them are None. This
 module imports no JAX, so it runs on any results table.
@@ -53,6 +59,9 @@ class SweepResult:
     pick_stability: float | None  # share of resamples picking the same cell
     n_boot: int
     alpha: float
+    null_stability: float | None = None  # the same share with the returns dealt to the cells at random
+    stability_p: float | None = None  # share of shuffles at least as stable as the real cells
+    n_perm: int = 0
 
     @property
     def n_cells(self) -> int:
@@ -80,8 +89,9 @@ class SweepResult:
         else:
             parts.append("no test (fewer than two cells with two seeds)")
         if self.pick_stability is not None:
-            parts.append(f"the pick recurs in {self.pick_stability * 100:.0f} % of seed resamples "
-                         f"(chance {100 / max(self.n_cells, 1):.0f} %)")
+            ref = (f"{self.null_stability * 100:.0f} % with the cells shuffled, p = {self.stability_p:.2g}"
+                   if self.null_stability is not None else f"chance {100 / max(self.n_cells, 1):.0f} %")
+            parts.append(f"the pick recurs in {self.pick_stability * 100:.0f} % of seed resamples ({ref})")
         return f"validation cells ({self.stage}): " + "; ".join(parts)
 
 
@@ -90,13 +100,27 @@ def _pick(means: Sequence[float]) -> int:
     return int(np.argmax(np.asarray(means, dtype=float)))
 
 
+def _stability(xs: Sequence[np.ndarray], rng: np.random.Generator, n_boot: int) -> float:
+    """Share of bootstrap resamples (each cell's values drawn with replacement) whose best cell is the
+    best cell of ``xs`` itself."""
+    best = _pick([x.mean() for x in xs])
+    boot = np.empty((n_boot, len(xs)))
+    for j, x in enumerate(xs):
+        idx = rng.integers(0, len(x), size=(n_boot, len(x)))
+        boot[:, j] = x[idx].mean(axis=1)
+    return float(np.mean(np.argmax(boot, axis=1) == best))
+
+
 def sweep_summary(rows: pd.DataFrame, params: Sequence[str], *, stage: str, value: str = "eval_return",
-                  alpha: float = 0.05, n_boot: int = 10_000, seed: int = 0) -> SweepResult:
+                  alpha: float = 0.05, n_boot: int = 10_000, seed: int = 0, n_perm: int = 200,
+                  n_boot_perm: int = 2_000) -> SweepResult:
     """Cells of one sweep (``rows``: one row a finished run, ``params`` naming the cell) against seed noise."""
     if not 0 < alpha < 1:
         raise ValueError(f"alpha {alpha}: must be in (0, 1)")
     if n_boot < 1:
         raise ValueError(f"n_boot {n_boot}: must be at least 1")
+    if n_perm < 0 or n_boot_perm < 1:
+        raise ValueError(f"n_perm {n_perm}, n_boot_perm {n_boot_perm}: need n_perm >= 0 and n_boot_perm >= 1")
     missing = [p for p in (*params, value) if p not in rows.columns]
     if missing:
         raise ValueError(f"sweep {stage}: no column(s) {missing}")
@@ -139,16 +163,20 @@ def sweep_summary(rows: pd.DataFrame, params: Sequence[str], *, stage: str, valu
         if np.ptp(pooled) > 0:
             k = stats.kruskal(*rep)
             h, hp = float(k.statistic), float(k.pvalue)
-    stability = None
+    stability = null = p_stab = None
     if len(groups) >= 2 and all(len(x) >= 2 for _, x in groups):
-        rng = np.random.default_rng(seed)
-        boot = np.empty((n_boot, len(groups)))
-        for j, (_, x) in enumerate(groups):
-            idx = rng.integers(0, len(x), size=(n_boot, len(x)))
-            boot[:, j] = x[idx].mean(axis=1)
-        stability = float(np.mean(np.argmax(boot, axis=1) == best))
+        xs = [x for _, x in groups]
+        stability = _stability(xs, np.random.default_rng(seed), n_boot)
+        if n_perm and np.ptp(np.concatenate(xs)) > 0:
+            # the reference: the same returns dealt to the same cell sizes at random (no cell better)
+            rng = np.random.default_rng([seed, 1])
+            pooled, cuts = np.concatenate(xs), np.cumsum([len(x) for x in xs])[:-1]
+            shuffled = [_stability(np.split(rng.permutation(pooled), cuts), rng, n_boot_perm)
+                        for _ in range(n_perm)]
+            null = float(np.mean(shuffled))
+            p_stab = (1 + sum(v >= stability for v in shuffled)) / (n_perm + 1)
     return SweepResult(stage, tuple(cells), cells[best].params, cells[best].mean, seed_sd, between,
-                       f, fp, h, hp, stability, n_boot, alpha)
+                       f, fp, h, hp, stability, n_boot, alpha, null, p_stab, n_perm if null is not None else 0)
 
 
 def cells_frame(res: SweepResult) -> pd.DataFrame:

@@ -173,9 +173,12 @@ pre=; [ -z "$pols" ] || pre="mkdir -p gpu_policies && cp /root/stage/pol/*.tar.g
 # 270-355 trained 32 runs; before that, three 510 s calls in a row were taken back and lost whole,
 # since a call's files come back only when it ends). Each call goes on from the warm machine's store and
 # checkpoints, so a takeback loses one short call; CKPT=1 brings every checkpoint back with it.
+# The timeout is a ceiling (only the time used counts): a call ends within DEADLINE_S + GRACE_S of its
+# stage's start plus ~30 s of unpacking and packing, and 2026-12-24's call 32 on an H100 took 352 s at
+# DEADLINE_S 270 (an evaluation ran into the grace), 8 s short of the old dl + 90
 dl=${DAY_DEADLINE_S:-270}
 cat <<TXT
-  $n. carry ["gpu_store", "gpu_code"], timeout_s $((dl + 90))
+  $n. carry ["gpu_store", "gpu_code"], timeout_s $((dl + 150))
      ${pre}CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
      again at once, the same, while the allowance holds its timeout and ~60 s more (each call takes in a
      group the one before left at a checkpoint); after any call whose wall.txt names parts left, at once:

@@ -31,6 +31,8 @@ def test_cells_far_apart_are_told_apart_and_the_pick_is_stable():
     assert res.anova_f == pytest.approx(f.statistic) and res.anova_p == pytest.approx(f.pvalue) and res.anova_p < 1e-4
     assert res.kruskal_p == pytest.approx(k.pvalue)
     assert res.pick_stability == 1.0  # no resample of these seeds lets another cell win
+    # dealt to the cells at random, these returns rarely give a pick that no resample moves
+    assert res.null_stability < 0.7 and res.stability_p < 0.05 and res.n_perm == 200
     c = res.cells[1]
     lo, hi = stats.t.interval(0.95, 2, loc=np.mean(cells[(0.05, 16.0)]), scale=stats.sem(cells[(0.05, 16.0)]))
     assert (c.ci_low, c.ci_high) == (pytest.approx(lo), pytest.approx(hi))
@@ -50,7 +52,19 @@ def test_cells_within_seed_noise_are_not_and_the_pick_is_near_a_draw():
     again = sweep_summary(_rows(cells).sample(frac=1.0, random_state=2), PARAMS, stage="validation",
                           n_boot=4000, seed=1)
     assert again == res  # seeded, and the rows' order changes nothing
-    assert "6 cells (3 seed(s) a cell)" in res.summary() and "chance 17 %" in res.summary()
+    assert "6 cells (3 seed(s) a cell)" in res.summary() and "with the cells shuffled" in res.summary()
+    assert res.stability_p > 0.05  # as stable as returns dealt to the cells at random
+
+
+def test_the_shuffled_reference_exceeds_chance_where_cells_have_two_seeds():
+    # the winner's curse: with two seeds a cell, the best observed cell keeps its place in many
+    # resamples of its own seeds even when every cell is the same, so 1 / cells is too low a reference
+    rng = np.random.default_rng(7)
+    cells = {(b, t): list(rng.normal(45.0, 0.7, 2)) for b in (0.02, 0.05, 0.1, 0.2) for t in (0.5, 1.0, 2.0, 4.0)}
+    res = sweep_summary(_rows(cells), PARAMS, stage="validation", n_boot=2000, n_perm=100, n_boot_perm=1000)
+    assert res.null_stability > 3 / len(cells)
+    assert 0 < res.stability_p <= 1 and res.pick_stability is not None
+    assert sweep_summary(_rows(cells), PARAMS, stage="validation", n_perm=0).null_stability is None
 
 
 def test_one_seed_a_cell_gives_means_but_no_interval_test_or_stability():

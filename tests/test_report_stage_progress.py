@@ -57,5 +57,5 @@ def test_stage_line_says_when_resumed_runs_fall_outside_the_wall(tmp_path):
     fresh = NS(name="formal", kind="formal", status="done", lock=None, runs=[_run("aaaa", "done")])
     rows = stage_rows(NS(stages={"validation": sp, "formal": fresh}), store)
     assert rows[0]["resumed"] == 1 and rows[1]["resumed"] == 0
-    assert "; 1 runs resumed, their earlier processes uncounted" in _stage_line(rows[0])
+    assert " wall, not counting the earlier processes of 1 resumed runs" in _stage_line(rows[0])
     assert "resumed" not in _stage_line(rows[1]) and rows[1]["wall_s"] is not None
