@@ -262,12 +262,16 @@ def test_mlflow_artifacts_beside_a_sqlite_db_elsewhere(tmp_path):
 
 
 def test_missing_stage_function_refused(tmp_path):
+    # a stage module loaded after sdo.stages takes the diagnostic kind's function away again: the run
+    # is refused before anything is written, with the one-line message and exit code 2
     d = workdir(tmp_path)
-    r = subprocess.run([sys.executable, "-m", "sdo.orchestrate.cli", "pipeline.yaml", "--executor", "inprocess"],
-                       cwd=d, capture_output=True, text=True, env={**os.environ, "SDO_STAGE_MODULES": ""})
-    if r.returncode == 2:  # sdo.stages absent (or incomplete): refused before anything is written
-        assert r.stderr.startswith("no stage function registered for kind '")
-        assert not (d / "runs").exists() and not (d / "mlflow.db").exists()
+    drop = tmp_path / "drop_diagnostic.py"
+    drop.write_text("from sdo.orchestrate import registry\nregistry._REGISTRY.pop('diagnostic', None)\n")
+    r = sdo_run(d, "pipeline.yaml", "--executor", "inprocess", SDO_STAGE_MODULES=f"{STAGES},{drop}")
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr.startswith("no stage function registered for kind 'diagnostic'"), r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert not (d / "runs").exists() and not (d / "mlflow.db").exists()
 
 
 def test_report_built_for_runs_made_with_overrides(tmp_path):
