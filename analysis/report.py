@@ -535,7 +535,9 @@ def _table_validation_cells(runs: pd.DataFrame) -> list[_Artifact]:
                    "its seeds do; the stability is the share of bootstrap resamples of each cell's seeds "
                    "in which the rule picks the same cell, beside the same share with the returns dealt to "
                    "the cells at random (the reference a pick by noise reaches; p: the share of such "
-                   "shuffles at least as stable).")
+                   "shuffles at least as stable). The margin is what the sweep can resolve: how far one cell's "
+                   "true mean must lie above all the others' for the rule to pick it in 80 % of sweeps, at the "
+                   "pooled seed sd and the smallest cell's seeds.")
         out.append(_table_artifact(f"table_validation_{_slug(stage)}", f"Validation cells ({stage})", caption,
                                    cells_frame(res), {"mean": ".3f", "sd": ".3f", "ci_low": ".3f",
                                                       "ci_high": ".3f"}))

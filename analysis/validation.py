@@ -19,6 +19,11 @@ cell do. :func:`sweep_summary` gives, for one sweep (one validation-kind stage):
   three outcomes), so 1 / number-of-cells is too low a reference: ``null_stability`` is the mean over
   ``n_perm`` shuffles and ``stability_p`` the share of shuffles at least as stable as the real cells
   (with the +1 correction of a permutation p-value).
+* what the sweep can resolve: ``resolvable_gap``, the margin by which one cell must beat every other
+  cell (the others level) for the rule to pick it with probability ``power`` (0.8), at the pooled seed
+  sd and the smallest cell size. Cell means are normal with variance sd^2 / n, so the pick probability
+  is the integral of phi(z) Phi(z + gap sqrt(n) / sd)^(cells - 1) over z; the gap is its root. A
+  sweep whose expected differences are smaller than this gap picks by noise however it is read.
 
 Without two seeds in every cell, the intervals, tests and stability that need them are None. This
 module imports no JAX, so it runs on any results table.
@@ -31,7 +36,7 @@ from typing import Any, Sequence
 
 import numpy as np
 import pandas as pd
-from scipy import stats
+from scipy import integrate, optimize, stats
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,8 @@ class SweepResult:
     null_stability: float | None = None  # the same share with the returns dealt to the cells at random
     stability_p: float | None = None  # share of shuffles at least as stable as the real cells
     n_perm: int = 0
+    resolvable_gap: float | None = None  # margin one cell needs over the rest to be picked with `power`
+    power: float = 0.8
 
     @property
     def n_cells(self) -> int:
@@ -92,6 +99,12 @@ class SweepResult:
             ref = (f"{self.null_stability * 100:.0f} % with the cells shuffled, p = {self.stability_p:.2g}"
                    if self.null_stability is not None else f"chance {100 / max(self.n_cells, 1):.0f} %")
             parts.append(f"the pick recurs in {self.pick_stability * 100:.0f} % of seed resamples ({ref})")
+        if self.resolvable_gap is not None:
+            n_min = min(c.n for c in self.cells)
+            grand = float(np.mean([c.mean for c in self.cells]))
+            rel = f" ({self.resolvable_gap / abs(grand) * 100:.1f} % of the mean)" if grand else ""
+            parts.append(f"the rule picks a cell {self.power * 100:.0f} % of the time once it beats the rest by "
+                         f"{self.resolvable_gap:.3g}{rel} at {n_min} seeds a cell")
         return f"validation cells ({self.stage}): " + "; ".join(parts)
 
 
@@ -109,6 +122,27 @@ def _stability(xs: Sequence[np.ndarray], rng: np.random.Generator, n_boot: int) 
         idx = rng.integers(0, len(x), size=(n_boot, len(x)))
         boot[:, j] = x[idx].mean(axis=1)
     return float(np.mean(np.argmax(boot, axis=1) == best))
+
+
+def resolvable_gap(seed_sd: float, n: int, cells: int, power: float = 0.8) -> float:
+    """The margin by which one cell's true mean must exceed every other cell's (all others equal) for the
+    rule (highest mean of ``n`` seeds) to pick it with probability ``power``, at seed sd ``seed_sd``."""
+    if not (seed_sd > 0 and math.isfinite(seed_sd)):
+        raise ValueError(f"seed_sd {seed_sd}: must be positive and finite")
+    if n < 1 or cells < 2:
+        raise ValueError(f"n {n}, cells {cells}: need n >= 1 and cells >= 2")
+    if not 1 / cells < power < 1:
+        raise ValueError(f"power {power}: must be in (1 / cells, 1)")
+
+    def pick_prob(delta: float) -> float:  # delta: the gap in units of a cell mean's sd
+        f = lambda z: stats.norm.pdf(z) * stats.norm.cdf(z + delta) ** (cells - 1)
+        return float(integrate.quad(f, -12.0, 12.0, limit=200)[0])
+
+    hi = 1.0
+    while pick_prob(hi) < power:
+        hi *= 2.0
+    delta = optimize.brentq(lambda d: pick_prob(d) - power, 0.0, hi, xtol=1e-10)
+    return float(delta * seed_sd / math.sqrt(n))
 
 
 def sweep_summary(rows: pd.DataFrame, params: Sequence[str], *, stage: str, value: str = "eval_return",
@@ -175,8 +209,12 @@ def sweep_summary(rows: pd.DataFrame, params: Sequence[str], *, stage: str, valu
                         for _ in range(n_perm)]
             null = float(np.mean(shuffled))
             p_stab = (1 + sum(v >= stability for v in shuffled)) / (n_perm + 1)
+    gap = None
+    if seed_sd is not None and seed_sd > 0 and len(cells) >= 2:
+        gap = resolvable_gap(seed_sd, min(c.n for c in cells), len(cells))
     return SweepResult(stage, tuple(cells), cells[best].params, cells[best].mean, seed_sd, between,
-                       f, fp, h, hp, stability, n_boot, alpha, null, p_stab, n_perm if null is not None else 0)
+                       f, fp, h, hp, stability, n_boot, alpha, null, p_stab, n_perm if null is not None else 0,
+                       gap)
 
 
 def cells_frame(res: SweepResult) -> pd.DataFrame:

@@ -8,7 +8,7 @@ import pytest
 from scipy import stats
 
 from analysis.headline import build_headline
-from analysis.validation import cells_frame, sweep_summary
+from analysis.validation import cells_frame, resolvable_gap, sweep_summary
 
 PARAMS = ["beta", "tau_distance"]
 
@@ -75,6 +75,31 @@ def test_one_seed_a_cell_gives_means_but_no_interval_test_or_stability():
     assert res.anova_p is None and res.kruskal_p is None and res.pick_stability is None and res.seed_sd is None
     assert res.between_sd == pytest.approx(np.std([45.0, 47.0, 47.0], ddof=1))
     assert "no test" in res.summary()
+
+
+def test_the_resolvable_gap_is_the_margin_the_rule_picks_at_the_stated_power():
+    # two cells: the pick is right when the difference of two means (sd * sqrt(2 / n)) is positive
+    assert resolvable_gap(1.0, 1, 2) == pytest.approx(stats.norm.ppf(0.8) * np.sqrt(2), rel=1e-7)
+    assert resolvable_gap(2.0, 4, 2, power=0.9) == pytest.approx(stats.norm.ppf(0.9) * np.sqrt(2), rel=1e-7)
+    # 24 cells of 3 seeds: simulated sweeps with one cell ahead by the gap pick it 80 % of the time
+    gap = resolvable_gap(0.65, 3, 24)
+    rng = np.random.default_rng(0)
+    means = rng.normal(0.0, 0.65 / np.sqrt(3), (40_000, 24))
+    means[:, 5] += gap
+    assert np.mean(means.argmax(axis=1) == 5) == pytest.approx(0.8, abs=0.01)
+    means[:, 5] -= gap / 2
+    assert np.mean(means.argmax(axis=1) == 5) < 0.6  # half the gap: picked far less often
+    assert resolvable_gap(0.65, 12, 24) == pytest.approx(gap / 2, rel=1e-6)  # four times the seeds halve it
+    assert resolvable_gap(0.65, 3, 72) > gap  # more cells to beat need a larger margin
+    for bad in ({"seed_sd": 0.0}, {"n": 0}, {"cells": 1}, {"power": 0.01}, {"power": 1.0}):
+        args = {"seed_sd": 1.0, "n": 3, "cells": 24, **bad}
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            resolvable_gap(**args)
+    cells = {(b, t): [45.0 + i * 0.1 + s for s in (-0.5, 0.0, 0.5)]
+             for i, (b, t) in enumerate((b, t) for b in (0.02, 0.05) for t in (0.5, 1.0))}
+    res = sweep_summary(_rows(cells), PARAMS, stage="validation", n_perm=0)
+    assert res.resolvable_gap == pytest.approx(resolvable_gap(0.5, 3, 4))
+    assert f"beats the rest by {res.resolvable_gap:.3g}" in res.summary() and "at 3 seeds a cell" in res.summary()
 
 
 def test_bad_input_is_refused():
