@@ -19,6 +19,10 @@ cell do. :func:`sweep_summary` gives, for one sweep (one validation-kind stage):
   three outcomes), so 1 / number-of-cells is too low a reference: ``null_stability`` is the mean over
   ``n_perm`` shuffles and ``stability_p`` the share of shuffles at least as stable as the real cells
   (with the +1 correction of a permutation p-value).
+* where every cell ran the same seeds (each seed one program start, one PRNG stream and, on the lent
+  GPUs, often one device), the same test with seed as a block: a two-way F test (cell + seed, no
+  interaction) and Friedman's rank test (scipy.stats.friedmanchisquare, three cells or more). A seed
+  shifts every cell alike, so removing it sharpens the test of the cells;
 * what the sweep can resolve: ``resolvable_gap``, the margin by which one cell must beat every other
   cell (the others level) for the rule to pick it with probability ``power`` (0.8), at the pooled seed
   sd and the smallest cell size. Cell means are normal with variance sd^2 / n, so the pick probability
@@ -67,6 +71,9 @@ class SweepResult:
     null_stability: float | None = None  # the same share with the returns dealt to the cells at random
     stability_p: float | None = None  # share of shuffles at least as stable as the real cells
     n_perm: int = 0
+    blocked_f: float | None = None  # cell effect with seed as a block (same seeds in every cell)
+    blocked_p: float | None = None
+    friedman_p: float | None = None
     resolvable_gap: float | None = None  # margin one cell needs over the rest to be picked with `power`
     power: float = 0.8
 
@@ -95,6 +102,9 @@ class SweepResult:
             parts.append(f"one-way F p = {self.anova_p:.3g}, Kruskal-Wallis p = {self.kruskal_p:.3g}")
         else:
             parts.append("no test (fewer than two cells with two seeds)")
+        if self.blocked_p is not None:
+            fr = f", Friedman p = {self.friedman_p:.3g}" if self.friedman_p is not None else ""
+            parts.append(f"with seed as a block F p = {self.blocked_p:.3g}{fr}")
         if self.pick_stability is not None:
             ref = (f"{self.null_stability * 100:.0f} % with the cells shuffled, p = {self.stability_p:.2g}"
                    if self.null_stability is not None else f"chance {100 / max(self.n_cells, 1):.0f} %")
@@ -209,12 +219,28 @@ def sweep_summary(rows: pd.DataFrame, params: Sequence[str], *, stage: str, valu
                         for _ in range(n_perm)]
             null = float(np.mean(shuffled))
             p_stab = (1 + sum(v >= stability for v in shuffled)) / (n_perm + 1)
+    bf = bp = frp = None
+    if "seed" in d.columns and len(groups) >= 2:
+        w = d.pivot_table(index=list(params), columns="seed", values=value, aggfunc="count")
+        if w.shape[1] >= 2 and len(w) == len(groups) and bool((w == 1).all().all()):
+            y = d.pivot_table(index=list(params), columns="seed", values=value).to_numpy(float)
+            k, b = y.shape
+            gm = y.mean()
+            ss_c = b * float(((y.mean(axis=1) - gm) ** 2).sum())
+            ss_s = k * float(((y.mean(axis=0) - gm) ** 2).sum())
+            ss_e = float(((y - gm) ** 2).sum()) - ss_c - ss_s
+            dfe = (k - 1) * (b - 1)
+            if ss_e > 1e-12 * max(1.0, ss_c + ss_s):
+                bf = (ss_c / (k - 1)) / (ss_e / dfe)
+                bp = float(stats.f.sf(bf, k - 1, dfe))
+            if k >= 3 and np.ptp(y) > 0:
+                frp = float(stats.friedmanchisquare(*y).pvalue)
     gap = None
     if seed_sd is not None and seed_sd > 0 and len(cells) >= 2:
         gap = resolvable_gap(seed_sd, min(c.n for c in cells), len(cells))
     return SweepResult(stage, tuple(cells), cells[best].params, cells[best].mean, seed_sd, between,
                        f, fp, h, hp, stability, n_boot, alpha, null, p_stab, n_perm if null is not None else 0,
-                       gap)
+                       bf, bp, frp, gap)
 
 
 def cells_frame(res: SweepResult) -> pd.DataFrame:

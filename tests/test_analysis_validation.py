@@ -102,6 +102,39 @@ def test_the_resolvable_gap_is_the_margin_the_rule_picks_at_the_stated_power():
     assert f"beats the rest by {res.resolvable_gap:.3g}" in res.summary() and "at 3 seeds a cell" in res.summary()
 
 
+def _ls_rss(y: np.ndarray, X: np.ndarray) -> float:
+    beta, *_ = np.linalg.lstsq(X, y, rcond=None)
+    return float(((y - X @ beta) ** 2).sum())
+
+
+def test_a_seed_shared_by_every_cell_is_taken_out_as_a_block():
+    # every seed shifts all cells alike (one PRNG stream, often one GPU); one cell is ahead by 1.5
+    rng = np.random.default_rng(11)
+    seed_shift = np.array([-3.0, 0.0, 3.0])
+    keys = [(b, t) for b in (0.02, 0.05) for t in (0.5, 1.0)]
+    ahead = {k: (1.5 if k == (0.05, 1.0) else 0.0) for k in keys}
+    cells = {k: list(45.0 + ahead[k] + seed_shift + rng.normal(0, 0.3, 3)) for k in keys}
+    res = sweep_summary(_rows(cells), PARAMS, stage="validation", n_perm=0)
+    assert res.anova_p > 0.05  # the seeds' spread hides the cell
+    assert res.blocked_p < 0.01 and res.friedman_p is not None
+    # the same F from least squares: cells + seeds against seeds alone
+    y = np.concatenate([cells[k] for k in keys])
+    cell_x = np.kron(np.eye(4), np.ones((3, 1)))
+    seed_x = np.tile(np.eye(3), (4, 1))
+    rss_full = _ls_rss(y, np.hstack([cell_x, seed_x[:, 1:]]))
+    rss_seed = _ls_rss(y, seed_x)
+    f = ((rss_seed - rss_full) / 3) / (rss_full / 6)
+    assert res.blocked_f == pytest.approx(f, rel=1e-9)
+    assert res.blocked_p == pytest.approx(stats.f.sf(f, 3, 6), rel=1e-9)
+    assert res.friedman_p == pytest.approx(stats.friedmanchisquare(*[cells[k] for k in keys]).pvalue)
+    assert "with seed as a block F p =" in res.summary() and "Friedman p =" in res.summary()
+    # cells with different seeds have no shared block: no blocked test
+    uneven = _rows(cells)
+    uneven = uneven[~((uneven["beta"] == 0.02) & (uneven["tau_distance"] == 0.5) & (uneven["seed"] == 2))]
+    res2 = sweep_summary(uneven, PARAMS, stage="validation", n_perm=0)
+    assert res2.blocked_p is None and res2.friedman_p is None and "as a block" not in res2.summary()
+
+
 def test_bad_input_is_refused():
     rows = _rows({(0.05, 4.0): [1.0, 2.0]})
     with pytest.raises(ValueError, match="alpha"):
