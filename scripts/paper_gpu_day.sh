@@ -127,7 +127,9 @@ fi
 # /root/stage/pol/, and the stage call copies them to gpu_policies/ first. RESUME_STAGES=a,b names the
 # resumed stages (default: those with a run not done).
 pols=
-rm -rf gpu_pol_[a-z]
+# a day's preparation (PREP_DEVICE=1 or RESUME=1) makes them afresh; PREP_DEVICE=0 alone (the report
+# rebuild into another STORE_PARENT) leaves a prepared day's folders alone
+if [ "${PREP_DEVICE:-1}" = 1 ] || [ "${RESUME:-0}" = 1 ]; then rm -rf gpu_pol_[a-z]; fi
 if [ "${RESUME:-0}" = 1 ] && ! tar -xzOf "$code" sdo/orchestrate/store.py 2>/dev/null | grep -q pruned; then
   pols=$(python3 scripts/resume_policies.py "$parent/runs" "${tree:-0}" "${RESUME_STAGES:-}") || exit 2
 fi

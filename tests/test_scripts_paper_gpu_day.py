@@ -70,8 +70,11 @@ def test_the_committed_store_rebuilds_under_its_keys(tmp_path):
     repo = _checkout(tmp_path)
     _pinned_code(repo / "gpu_code")
     parent = tmp_path / "paper"
+    (repo / "gpu_pol_a").mkdir()  # a prepared day's policies: the rebuild (PREP_DEVICE=0) keeps them
+    (repo / "gpu_pol_a" / "pol.tar.gz").write_bytes(b"policies")
     r = _run(repo, parent)
     assert r.returncode == 0, r.stderr
+    assert (repo / "gpu_pol_a" / "pol.tar.gz").read_bytes() == b"policies"
     with tarfile.open(repo / "gpu_store" / "store.tar.gz") as t:
         names = t.getnames()
     committed = tarfile.open(repo / "reports" / "paper_gpu" / "store.tar.gz").getnames()
