@@ -28,6 +28,7 @@ __all__ = [
     "fig_diagnostic",
     "fig_paired",
     "fig_training_curves",
+    "fig_paired_spread",
     "reward_term_metrics",
     "seed_bands",
     "save_figure",
@@ -419,6 +420,32 @@ def fig_training_curves(curves: pd.DataFrame, *, title: str = "Training curves (
     if terms:
         _terms_panel(axes[-1], curves, terms)
     fig.suptitle(title)
+    return fig
+
+
+def fig_paired_spread(spreads: Mapping[str, pd.DataFrame], *, metric: str = "train/mimic_return",
+                      window: int = 10) -> Figure:
+    """Two panels along training, a line per stage: (a) the sd over seeds of the paired difference
+    (sdo - baseline) of ``metric``, (b) its mean. ``spreads``: {stage: analysis.replication.paired_spread
+    output}; stages with no rows are left out."""
+    have = {k: v for k, v in spreads.items() if v is not None and len(v)}
+    if not have:
+        raise ValueError("paired spread: no stage has two seeds with both arms logged")
+    fig, (a, b) = _new_figure(10.0, 3.8, ncols=2)
+    for i, (stage, df) in enumerate(have.items()):
+        label = f"{stage} (≤{int(df['n'].max())} seeds)"
+        a.plot(df["step"], df["sd"], color=f"C{i}", lw=1.4, label=label)
+        b.plot(df["step"], df["mean"], color=f"C{i}", lw=1.4, label=label)
+    b.axhline(0.0, color="k", lw=0.6)
+    short = metric.split("/", 1)[-1].replace("_", " ")
+    a.set_title(f"(a) sd over seeds of sdo − baseline, {short}")
+    b.set_title(f"(b) mean over seeds of sdo − baseline, {short}")
+    for ax in (a, b):
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(f"{short} (mean of the last {window} updates)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("Paired differences along training: where a stage's bonus is ~0, this is execution noise")
     return fig
 
 

@@ -12,6 +12,11 @@ side, one row per (condition, seed) present in both runs tables:
 * the paired test of each execution over the seeds they share (:func:`analysis.stats.paired_compare`).
 
 It reads runs tables (the report's ``runs.csv``) only, so it imports no JAX.
+
+:func:`paired_spread` reads training curves instead: along training, how far apart the two arms of
+a seed are (sd over seeds of the paired difference). In a stage whose bonus is numerically zero the
+two arms of a seed differ only by execution, so its curve is the yardstick for a stage whose bonus
+acts (2026-12-24: Eq. 23's ``formal`` beside ``formal_live``).
 """
 from __future__ import annotations
 
@@ -23,7 +28,7 @@ import pandas as pd
 
 from analysis.stats import paired_compare
 
-__all__ = ["ReplicationResult", "compare_executions"]
+__all__ = ["ReplicationResult", "compare_executions", "paired_spread"]
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,44 @@ def compare_executions(a: pd.DataFrame, b: pd.DataFrame, *, stage: str, endpoint
         mean_diff_a=float(da.mean()), mean_diff_b=float(db.mean()),
         t_pvalue_a=pa.t_pvalue, t_pvalue_b=pb.t_pvalue,
     )
+
+
+def paired_spread(curves: pd.DataFrame, *, metric: str = "train/mimic_return", window: int = 10,
+                  baseline: str = "baseline", treatment: str = "sdo") -> pd.DataFrame:
+    """Along training: the paired difference (treatment - baseline) of ``metric`` over the seeds that
+    logged both arms, each arm's curve first averaged over its last ``window`` logged updates
+    (a trailing mean, so one noisy update does not decide it).
+
+    ``curves`` is one stage's long table (``condition, seed, step, metric, value``). Returns one row
+    per step both arms of at least two seeds logged: ``step, n`` (seeds), ``mean, sd`` (ddof 1) and
+    ``mean_abs`` of the differences. Raises ValueError for a missing column or a window below 1."""
+    need = {"condition", "seed", "step", "metric", "value"}
+    missing = need - set(curves.columns)
+    if missing:
+        raise ValueError(f"training curves: missing column(s) {sorted(missing)}")
+    if window < 1:
+        raise ValueError(f"paired_spread: window {window}: must be at least 1")
+    c = curves[(curves["metric"] == metric) & curves["condition"].isin([baseline, treatment])]
+    c = c.dropna(subset=["step", "value"])
+    diffs = {}
+    for seed, g in c.groupby("seed"):
+        arms = {}
+        for cond, h in g.groupby("condition"):
+            series = h.groupby("step")["value"].mean().sort_index().astype(float)
+            arms[cond] = series.rolling(window, min_periods=window).mean()
+        if baseline in arms and treatment in arms:
+            d = (arms[treatment] - arms[baseline]).dropna()
+            if len(d):
+                diffs[seed] = d
+    cols = ["step", "n", "mean", "sd", "mean_abs"]
+    if len(diffs) < 2:
+        return pd.DataFrame(columns=cols)
+    wide = pd.concat(diffs, axis=1).sort_index()
+    n = wide.notna().sum(axis=1)
+    wide, n = wide[n >= 2], n[n >= 2]
+    return pd.DataFrame({"step": wide.index.to_numpy(float), "n": n.to_numpy(int),
+                         "mean": wide.mean(axis=1).to_numpy(float), "sd": wide.std(axis=1, ddof=1).to_numpy(float),
+                         "mean_abs": wide.abs().mean(axis=1).to_numpy(float)})[cols].reset_index(drop=True)
 
 
 def main(argv: list[str] | None = None) -> int:

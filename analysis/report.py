@@ -36,6 +36,7 @@ import pandas as pd
 from analysis import figures as F
 from analysis import tables as T
 from analysis.headline import PAPER, build_headline, formal_stages, headline_html, stage_progress
+from analysis.replication import paired_spread
 from analysis.validation import cells_frame, sweep_summary
 from analysis.stats import bootstrap_warning, compare_family, min_detectable_dz, n_required, paired_t_power
 from sdo.study import CONDITIONS
@@ -459,6 +460,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
         artifacts += sec.artifacts
     _write_section_json(out, sections)
     artifacts += _training_curves(curves, runs)
+    artifacts += _paired_spread(curves)
     artifacts += _table_zero_action(runs, missing)
     artifacts += _table3_roles(tables, missing)
     artifacts += _table4_settings(tables, missing)
@@ -874,6 +876,47 @@ def _write_section_json(out: Path, sections: Sequence[_Section]) -> None:
     for f in out.glob("paired_*.json"):
         if f.name not in keep and f.is_file():
             f.unlink()
+
+
+PAIRED_SPREAD_WINDOW = 10
+
+
+def _paired_spread(curves: pd.DataFrame | None) -> list[_Artifact]:
+    """Fig. and table: the paired difference (sdo - baseline) of the train mimic return along training,
+    for every stage with both arms logged for at least three seeds (analysis.replication.paired_spread)."""
+    if curves is None:
+        return []
+    spreads, rows = {}, []
+    for stage, g in curves.groupby("stage", sort=True):
+        try:
+            sp = paired_spread(g, window=PAIRED_SPREAD_WINDOW)
+        except ValueError:
+            continue
+        if len(sp) == 0 or int(sp["n"].max()) < 3:
+            continue
+        spreads[str(stage)] = sp
+        top = sp.loc[sp["sd"].idxmax()]
+        last = sp.iloc[-1]
+        rows.append({"stage": str(stage), "seeds": int(sp["n"].max()), "last_step": float(last["step"]),
+                     "sd_last": float(last["sd"]), "mean_last": float(last["mean"]),
+                     "sd_max": float(top["sd"]), "step_of_sd_max": float(top["step"])})
+    if not spreads:
+        return []
+    table = pd.DataFrame(rows)
+    caption = (f"The paired difference sdo − baseline of the train mimic return along training, each arm "
+               f"first averaged over its last {PAIRED_SPREAD_WINDOW} logged updates; the sd and the mean are "
+               "over the seeds that logged both arms (training logs, not the evaluated endpoint). Where a "
+               "stage's bonus is numerically zero (see the bonus line of the headline) its two arms differ "
+               "only by execution, so its curve is the yardstick for the others.")
+    inputs = (pd.concat(spreads, names=["stage"]).reset_index(level=0),)
+    return [
+        _figure_artifact("paired_spread", "Paired differences along training", caption, inputs,
+                         lambda s=spreads: F.fig_paired_spread(s, window=PAIRED_SPREAD_WINDOW)),
+        _table_artifact("table_paired_spread", "Paired differences along training, by stage",
+                        caption + " One row a stage: at its last logged update, and where the sd peaks.", table,
+                        {"last_step": ".4g", "step_of_sd_max": ".4g", "sd_last": ".2f", "mean_last": ".2f",
+                         "sd_max": ".2f"}),
+    ]
 
 
 def _training_curves(curves: pd.DataFrame | None, runs: pd.DataFrame | None = None) -> list[_Artifact]:

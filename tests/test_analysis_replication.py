@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analysis.replication import compare_executions
+from analysis.replication import compare_executions, paired_spread
 
 
 def _table(values: dict[tuple[str, int], float], stage: str = "powered") -> pd.DataFrame:
@@ -73,3 +73,40 @@ def test_cli_writes_the_comparison(tmp_path):
     assert p.returncode == 0, p.stderr
     doc = json.loads(out.read_text())
     assert doc["n_seeds"] == 3 and doc["mean_diff_a"] == pytest.approx(1.0) and doc["mean_diff_b"] == pytest.approx(2.0)
+
+
+def _curves(diff_by_seed: dict[int, float], steps=range(1, 21), metric="train/mimic_return") -> pd.DataFrame:
+    """Baseline value = step + 10 * seed; sdo adds diff_by_seed[seed] from step 11 on."""
+    rows = []
+    for seed, d in diff_by_seed.items():
+        for s in steps:
+            base = float(s + 10 * seed)
+            rows.append({"condition": "baseline", "seed": seed, "step": s * 100, "metric": metric, "value": base})
+            rows.append({"condition": "sdo", "seed": seed, "step": s * 100, "metric": metric,
+                         "value": base + (d if s > 10 else 0.0)})
+            rows.append({"condition": "sdo", "seed": seed, "step": s * 100, "metric": "other", "value": 1e9})
+    return pd.DataFrame(rows)
+
+
+def test_paired_spread_follows_the_trailing_window():
+    sp = paired_spread(_curves({0: 2.0, 1: -2.0, 2: 0.0}), window=5)
+    # the first full window ends at step 500; arms agree until step 1000
+    assert sp["step"].iloc[0] == 500.0 and (sp["n"] == 3).all()
+    early = sp[sp["step"] <= 1000]
+    assert np.allclose(early[["mean", "sd", "mean_abs"]].to_numpy(), 0.0)
+    # at step 1300 three of the five window updates carry the difference: 2 * 3/5, -2 * 3/5, 0
+    row = sp[sp["step"] == 1300].iloc[0]
+    assert row["mean"] == pytest.approx(0.0) and row["sd"] == pytest.approx(1.2)
+    assert row["mean_abs"] == pytest.approx(0.8)
+    last = sp.iloc[-1]
+    assert last["step"] == 2000.0 and last["sd"] == pytest.approx(2.0)
+
+
+def test_paired_spread_needs_two_seeds_with_both_arms_and_checks_input():
+    c = _curves({0: 1.0, 1: 1.0})
+    one = c[~((c["seed"] == 1) & (c["condition"] == "sdo"))]
+    assert len(paired_spread(one, window=3)) == 0
+    with pytest.raises(ValueError, match="window"):
+        paired_spread(c, window=0)
+    with pytest.raises(ValueError, match="seed"):
+        paired_spread(c.drop(columns=["seed"]))

@@ -24,16 +24,21 @@ def test_full_report_outputs(full_report):
     assert res.missing == []
     for f in ("runs.csv", "paired.json", "provenance.json", "manifest.json", "index.html"):
         assert (out / f).is_file(), f
-    for fig in ("fig3_validation", "fig4_spearman", "fig5_diagnostic", "fig6_paired", "curves_formal"):
+    for fig in ("fig3_validation", "fig4_spearman", "fig5_diagnostic", "fig6_paired", "curves_formal",
+                "paired_spread"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 0
         assert (out / "figures" / f"{fig}.pdf").stat().st_size > 0
-    for tab in ("table3_roles", "table4_settings", "table5_return", "table5_episode_length"):
+    for tab in ("table3_roles", "table4_settings", "table5_return", "table5_episode_length", "table_paired_spread"):
         assert (out / "tables" / f"{tab}.csv").is_file() and (out / "tables" / f"{tab}.md").is_file()
     runs = pd.read_csv(out / "runs.csv")
     for c in ("stage", "condition", "seed", "run_key", "status", "total_timesteps", "eval_return",
               "eval_episode_length", "beta", "lambda_ref", "tau_energy", "tau_distance"):
         assert c in runs.columns
     assert len(runs) == len(synth_tables(0).runs)
+    spread = pd.read_csv(out / "tables" / "table_paired_spread.csv")
+    # the synthetic formal study: 5 seeds logged at 11 steps, so a 10-update window ends at steps 900 and 1000
+    assert list(spread["stage"]) == ["formal"] and int(spread["seeds"].iloc[0]) == 5
+    assert spread["last_step"].iloc[0] == 1000 and spread["sd_last"].iloc[0] > 0
     paired = json.loads((out / "paired.json").read_text())
     assert paired["available"] and paired["family"] == ["return", "episode_length"]
     ret = paired["comparisons"]["return"]
