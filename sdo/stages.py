@@ -332,6 +332,21 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
 
 
+def _attempts_summary(history: list[dict], device: str, wall_s: float) -> dict:
+    """What a run's results say of all its processes, not only the last (``device``, ``wall_s``,
+    ``sps_aggregate`` are this process's): ``devices``, every device an attempt trained or evaluated
+    on, in order; ``attempts``; ``wall_s_total``, this process's wall time plus the earlier attempts'
+    (started to ended, as status.json's history has them; a killed one to its last progress report)."""
+    earlier = history[:-1]
+    devices: list[str] = []
+    for d in [h.get("device") for h in earlier] + [device]:
+        if d and d not in devices:
+            devices.append(str(d))
+    before = sum(max(0.0, float(h["ended"]) - float(h["started"])) for h in earlier
+                 if isinstance(h.get("ended"), (int, float)) and isinstance(h.get("started"), (int, float)))
+    return {"devices": devices, "attempts": max(1, len(history)), "wall_s_total": float(before + wall_s)}
+
+
 def _control_group(ctxs: list[RunContext]) -> list:
     """Train the runs of one group as one vmapped PPO program, then evaluate each (Sec. 4.4)."""
     # A group resumes together from one common checkpoint step, so that the vmapped program (and its
@@ -392,6 +407,9 @@ def _control_group(ctxs: list[RunContext]) -> list:
             template = jax.eval_shape(lambda k: trainer.init(k, env.params), rngs[0])
             singles = [restore_runner(template, c.ckpt.latest()[1]) for c in ctxs]
             runner = jax.tree.map(lambda *xs: jnp.stack(xs), *singles)
+    device = _device()
+    for c in ctxs:  # which device this attempt ran on, kept in the run's history across resumes
+        c.note_attempt(device=device)
     total = ppo.num_updates
     per_update = ppo.num_envs * ppo.num_steps  # env-steps a run takes per PPO update
     rate = [None]  # the last chunk's measured env-steps/s of one run (train_many's timing, no compile)
@@ -416,7 +434,6 @@ def _control_group(ctxs: list[RunContext]) -> list:
     for c in ctxs:
         c.progress(total * per_update, total * per_update, phase="evaluating", unit="env-steps")
     results: list = []
-    device = _device()
     for i, c in enumerate(ctxs):
         if res.failures[i] is not None:
             results.append(RunFailed(res.failures[i]))
@@ -452,6 +469,7 @@ def _control_group(ctxs: list[RunContext]) -> list:
                    backend=env.backend, warp_buffers=env.buffers,
                    sps_aggregate=float(res.sps), compile_s=float(res.compile_s),
                    wall_s=float(time.perf_counter() - t_start),
+                   **_attempts_summary(c.attempts(), device, float(time.perf_counter() - t_start)),
                    train_mimic_return_final=last.get("train/mimic_return"),
                    train_episode_length_final=last.get("train/episode_length"),
                    train_sdo_bonus_final=last.get("train/sdo_bonus"))

@@ -327,6 +327,13 @@ def test_sigkill_then_resume(reference, tmp_path):
     for k, step in cut.items():  # the interrupted ones resumed from their checkpoints
         st = _status(store / k)
         assert st["status"] == "done" and st["attempts"] == 2 and st["resumed_from"] == step, (k, st)
+        # both processes are on record: the killed one closed at its last progress report, each with its device
+        h = st["history"]
+        assert [e["status"] for e in h] == ["killed", "done"] and [e["resumed_from"] for e in h] == [None, step], h
+        assert h[0]["started"] <= h[0]["ended"] <= h[1]["started"] and all(":" in e["device"] for e in h), h
+        res = json.loads((store / k / "results.json").read_text())
+        assert res["attempts"] == 2 and res["devices"] == [h[1]["device"]], res
+        assert res["wall_s_total"] > res["wall_s"], res
     for rr in plan.runs:
         assert rr.status == "done", (rr.stage, rr.key, rr.status)
         if rr.key not in before:  # not started before the kill: one attempt

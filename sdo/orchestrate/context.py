@@ -43,6 +43,15 @@ class RunContext:
     def ckpt(self) -> Checkpoints:
         return self.rundir.ckpt
 
+    def note_attempt(self, **fields) -> None:
+        """Record ``fields`` in this attempt's entry of the run's history (status.json)."""
+        if self.rundir is not None:
+            self.rundir.note_attempt(**fields)
+
+    def attempts(self) -> list[dict]:
+        """The run's attempts so far, this one last ([] without a run directory)."""
+        return self.rundir.history() if self.rundir is not None else []
+
     def log_metrics(self, step: int, metrics: dict[str, float]) -> None:
         self.rundir.append_metrics(step, metrics)
 

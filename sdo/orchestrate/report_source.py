@@ -62,9 +62,14 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
             if res:
                 for k in ("total_timesteps", "eval_return", "eval_episode_length", "eval_episodes",
                           "zero_action_return", "zero_action_episode_length",
-                          "train_mimic_return_final", "train_sdo_bonus_final", "wall_s", "sps", "device"):
+                          "train_mimic_return_final", "train_sdo_bonus_final", "wall_s", "sps", "device",
+                          "wall_s_total", "attempts"):
                     if k in res:
                         row[k] = res[k]
+                # every device the run's processes ran on (results since 2026-12-24; before, the last only)
+                ran_on = [str(d) for d in (res.get("devices") or ([res["device"]] if res.get("device") else []))]
+                if ran_on:
+                    row["devices"] = " + ".join(ran_on)
                 # a run resumed at its last update trains nothing in its last process, whose results then
                 # hold no final training metric (2026-12-24: 8 of 24 powered_std05 sdo runs): the last
                 # logged update is that metric, as it is for every run trained in one go
@@ -74,8 +79,7 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
                         for k, name in FINAL_METRICS.items():
                             if row.get(k) is None and isinstance(last.get(name), (int, float)):
                                 row[k] = float(last[name])
-                if res.get("device"):
-                    extra["devices"].add(str(res["device"]))
+                extra["devices"].update(ran_on)
                 if store.run(r.key).state() == "done":  # what ran where, per stage (the report's provenance)
                     stored = (store.run(r.key).config() or {}).get("config") or r.config or {}
                     env = stored.get("env") or {}
@@ -84,8 +88,7 @@ def _run_rows(plan, store: RunStore) -> tuple[list[dict], list[dict], dict]:
                         "solver_iterations": env.get("solver_iterations"), "ls_iterations": env.get("ls_iterations"),
                         "devices": set(), "total_timesteps": set(), "runs_done": 0})
                     st["runs_done"] += 1
-                    if res.get("device"):
-                        st["devices"].add(str(res["device"]))
+                    st["devices"].update(ran_on)
                     if res.get("total_timesteps") is not None:
                         st["total_timesteps"].add(int(res["total_timesteps"]))
             rows.append(row)

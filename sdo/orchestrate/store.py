@@ -5,7 +5,9 @@ Layout of ``<store>/<key>/``::
     config.json      the run's identity document (kind, resolved config, condition, params, seed,
                      code version, input hashes) plus display fields (stage, study)
     status.json      {status: running|partial|done|failed, attempts, created, started, updated,
-                      finished, host, pid, reason, results_sha256, artifacts_sha256 (when done)}
+                      finished, host, pid, reason, results_sha256, artifacts_sha256 (when done),
+                      history: one entry an attempt {attempt, started, host, pid, resumed_from, ended,
+                      status, and what the stage noted, e.g. device}}
     inputs.json      {upstream run key: its results_hash} as read when this run started
     checkpoints/     ckpt-<step>.npz (zip CRCs) | ckpt-<step>.bin (sha256 footer); last two kept;
                      an unreadable one is moved to checkpoints/bad/
@@ -391,12 +393,26 @@ class RunDir:
         st = self._safe_status()
         t = now()
         st.setdefault("created", t)
+        history = st.get("history") if isinstance(st.get("history"), list) else []
+        if history and isinstance(history[-1], dict) and "ended" not in history[-1]:
+            # the running attempt ends here; one that is still open when the next starts was killed
+            # unseen, and its last progress report (or status update) is the latest time it is known
+            # to have lived
+            if status == "running":
+                seen = [st.get("updated"), (self.progress() or {}).get("time")]
+                seen = [x for x in seen if isinstance(x, (int, float)) and x >= history[-1].get("started", 0)]
+                history[-1].update(ended=max(seen) if seen else history[-1].get("started", t), status="killed")
+            else:
+                history[-1].update(ended=t, status=status)
         st.update(status=status, updated=t, host=socket.gethostname(), pid=os.getpid(), key=self.key)
         if status == "running":
             st["attempts"] = int(st.get("attempts", 0)) + 1
             st["started"] = t
             st.pop("reason", None)
             st.pop("finished", None)
+            history.append({"attempt": st["attempts"], "started": t, "host": socket.gethostname(),
+                            "pid": os.getpid(), "resumed_from": extra.get("resumed_from")})
+        st["history"] = history
         if status in ("done", "failed"):
             st["finished"] = t
         if status == "done":  # what later reads check results.json and artifacts.json against
@@ -409,6 +425,21 @@ class RunDir:
         st.update(extra)
         atomic_write_json(self.path / STATUS_FILE, st)
         return st
+
+    def note_attempt(self, **fields) -> None:
+        """Add ``fields`` (JSON-able) to the running attempt's entry of status.json's ``history``
+        (what only the stage knows, e.g. the device it runs on). No-op when no attempt is running."""
+        st = self._safe_status()
+        history = st.get("history")
+        if st.get("status") != "running" or not isinstance(history, list) or not history:
+            return
+        history[-1].update(fields)
+        atomic_write_json(self.path / STATUS_FILE, st)
+
+    def history(self) -> list[dict]:
+        """status.json's attempts, oldest first ([] for a run stored before the history was kept)."""
+        h = self._safe_status().get("history")
+        return [e for e in h if isinstance(e, dict)] if isinstance(h, list) else []
 
     def truncate_metrics(self, upto_step: int | None) -> None:
         """Keep only complete metric lines with step <= ``upto_step`` (all dropped if None)."""
