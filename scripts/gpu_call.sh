@@ -25,6 +25,15 @@
 #   reeval   scripts/reevaluate.py on REEVAL_STAGE's (default formal) stored policies with 512 envs and
 #            --check -> $OUT/reeval_<stage>_e512.json; the policies come from the carried
 #            gpu_policies/*.tar.gz (carry the formal ones only: the call must stay under 64 MiB)
+# With CKPT=1 GRACE_S defaults to 60 and may not be less: a stop goes on to the group's next checkpoint
+# (10 PPO updates of ten formal runs, ~45 s on an H100) and writes it; 2026-12-25 call 43 (GRACE_S 30)
+# was killed while the ten checkpoints were being written, leaving four runs one checkpoint ahead.
+# ALIGN=1 (with CKPT=1; paper_gpu_day.sh says when): where the stage's unfinished runs resume from
+# different checkpoint steps (such a kill), only the newest checkpoint of each came back, so the pinned
+# code cannot roll the ones ahead back and trains the sets one after the other, as separate programs.
+# The align pass first runs the stage only until the runs behind reach the next checkpoint: the code
+# trains the lowest set first, and a stop asked while that set compiles lands at its first checkpoint.
+# Then the stage runs as usual, all its runs in one program again.
 # STUDY_CODE=FILE (a `git archive COMMIT sdo | gzip`, made by scripts/study_code.sh): a study that spans
 # working days keeps the code it started with. FILE replaces this tree's sdo/ before anything runs, so
 # what trains and the runs' code version (a hash of sdo/) are the study's own, whatever main holds now.
@@ -44,6 +53,13 @@ fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 SPEC="${SPEC:-experiments/gpu.yaml}"
 [ -f "$SPEC" ] || { echo "error: SPEC $SPEC: no such file" | tee "$OUT/error.txt"; exit 2; }
+if [ -n "${CKPT:-}" ]; then
+  GRACE_S="${GRACE_S:-60}"
+  if ! [[ "$GRACE_S" =~ ^[0-9]+$ ]] || [ "$GRACE_S" -lt 60 ]; then
+    echo "error: GRACE_S=$GRACE_S: with CKPT=1 a stop must reach its next checkpoint and write it; give GRACE_S >= 60" | tee "$OUT/error.txt"
+    exit 2
+  fi
+fi
 if grep -Eq "backend: *warp" "$SPEC"; then . scripts/warp_site.sh && { warp_site || exit 3; }; fi
 # fail in seconds, not after the stage starts, when a carried wheel is missing (scripts/gpu_wheels.sh)
 python3 -c "import mujoco, mujoco.mjx, pydantic, yaml" 2>/dev/null \
@@ -150,17 +166,87 @@ EXTRAS=" ${*:2} "
 if [[ "$EXTRAS" == *" bench "* ]] && [ -n "${BENCH_FIRST:-}" ]; then run_bench; fi
 T_START=$(date +%s)
 DEADLINE_S="${DEADLINE_S:-${STAGE_TIMEOUT:-540}}"
+# the newest checkpoint step of each unfinished run of stage $1 that has one: "KEY STEP" lines
+ckpt_steps() {
+  python3 - "$STORE/runs" "$1" <<'PY'
+import json, re, sys
+from pathlib import Path
+root, stage = Path(sys.argv[1]), sys.argv[2]
+for cfg in sorted(root.glob("*/config.json")):
+    d = cfg.parent
+    try:
+        if json.loads(cfg.read_text()).get("stage") != stage:
+            continue
+        if json.loads((d / "status.json").read_text()).get("status") == "done":
+            continue
+    except (OSError, ValueError):
+        continue
+    steps = [int(m.group(1)) for p in (d / "checkpoints").glob("ckpt-*")
+             if (m := re.fullmatch(r"ckpt-(\d+)\.(bin|npz)", p.name))]
+    if steps:
+        print(d.name, max(steps))
+PY
+}
+# ALIGN=1: bring the runs behind to the next checkpoint in a short first pass (see the header)
+align_pass() {
+  local st=$1 steps lo behind t0 pid seen k
+  steps=$(ckpt_steps "$st")
+  [ "$(echo "$steps" | awk 'NF == 2 {print $2}' | sort -u | grep -c .)" -gt 1 ] || return 0
+  lo=$(echo "$steps" | awk 'NF == 2 {print $2}' | sort -n | head -1)
+  behind=$(echo "$steps" | awk -v lo="$lo" '$2 == lo {print $1}')
+  echo "align $st: $(echo "$behind" | wc -l) run(s) at step $lo, the others at $(echo "$steps" | awk -v lo="$lo" '$2 != lo {print $2}' | sort -un | tr '\n' ' ')" | tee -a "$OUT/wall.txt"
+  # the runs ahead do not train in this pass, and may not in this call: their restored checkpoints count
+  # as this machine's (newer than its marker), so they come back with the call's parts whatever happens
+  echo "$steps" | awk -v lo="$lo" 'NF == 2 && $2 != lo {printf "%s/runs/%s/checkpoints/ckpt-%012d.*\n", s, $1, $2}' s="$STORE" \
+    | while read -r g; do for f in $g; do [ -f "$f" ] && touch "$f"; done; done
+  left=$(( DEADLINE_S - ($(date +%s) - T_START) ))
+  t0=$(date +%s)
+  # shellcheck disable=SC2086
+  timeout -k "$GRACE_S" "$left" python3 -m sdo.orchestrate.cli "$SPEC" --executor inprocess --no-mlflow \
+    --store $STORE/runs --only "$st" ${SETS:-} > "$OUT/align.log" 2>&1 &
+  pid=$!
+  seen=
+  while kill -0 "$pid" 2>/dev/null; do
+    for k in $behind; do
+      if python3 - "$STORE/runs/$k/progress.json" "$t0" <<'PY' 2>/dev/null
+import json, sys
+p = json.load(open(sys.argv[1]))
+sys.exit(0 if p.get("info", {}).get("phase") == "compiling" and float(p.get("time", 0)) >= float(sys.argv[2]) else 1)
+PY
+      then seen=$k; break; fi
+    done
+    [ -n "$seen" ] && break
+    sleep 1
+  done
+  [ -n "$seen" ] && kill -TERM "$pid" 2>/dev/null
+  wait "$pid"
+  grep -v "steps/s" "$OUT/align.log" >> "$OUT/stages.log"
+  steps=$(ckpt_steps "$st")
+  if [ "$(echo "$steps" | awk 'NF == 2 {print $2}' | sort -u | grep -c .)" -le 1 ]; then
+    echo "align $st: all $(echo "$steps" | grep -c .) run(s) at step $(echo "$steps" | awk '{print $2}' | head -1) ($(( $(date +%s) - t0 )) s)" | tee -a "$OUT/wall.txt"
+  else
+    echo "align $st: steps still differ ($(echo "$steps" | awk '{print $2}' | sort -un | tr '\n' ' ')): the stage trains the sets one after the other" | tee -a "$OUT/wall.txt"
+  fi
+}
 : > "$OUT/wall.txt"
 IFS=',' read -ra ONLY <<< "$1"
 [ "$1" = "-" ] && ONLY=()
 for st in "${ONLY[@]}"; do
   left=$(( DEADLINE_S - ($(date +%s) - T_START) ))
   if [ "$left" -lt 30 ]; then echo "skip $st: ${left} s left" | tee -a "$OUT/wall.txt"; continue; fi
-  T0=$(date +%s)
-  # shellcheck disable=SC2086
-  timeout -k "${GRACE_S:-30}" "$left" python3 -m sdo.orchestrate.cli "$SPEC" --executor inprocess --no-mlflow \
-    --store $STORE/runs --only "$st" ${SETS:-} 2>&1 | grep -v "steps/s" | tee -a "$OUT/stages.log" | tail -25
-  echo "stage $st wall: $(( $(date +%s) - T0 )) s (limit $left s)" | tee -a "$OUT/wall.txt"
+  if [ -n "${CKPT:-}" ] && [ "${ALIGN:-0}" = 1 ]; then
+    align_pass "$st"
+    left=$(( DEADLINE_S - ($(date +%s) - T_START) ))
+  fi
+  if [ "$left" -lt 30 ]; then  # what the align pass trained is still packed below
+    echo "skip $st after its align pass: ${left} s left" | tee -a "$OUT/wall.txt"
+  else
+    T0=$(date +%s)
+    # shellcheck disable=SC2086
+    timeout -k "${GRACE_S:-30}" "$left" python3 -m sdo.orchestrate.cli "$SPEC" --executor inprocess --no-mlflow \
+      --store $STORE/runs --only "$st" ${SETS:-} 2>&1 | grep -v "steps/s" | tee -a "$OUT/stages.log" | tail -25
+    echo "stage $st wall: $(( $(date +%s) - T0 )) s (limit $left s)" | tee -a "$OUT/wall.txt"
+  fi
   # the store without the trained policies (0.8 MB a run, incompressible) travels in every later call;
   # the policies come back beside it in their own archive
   (cd $STORE && tar --exclude='*/checkpoints/*' --exclude='predictor.msgpack' --exclude='dataset.npz' \

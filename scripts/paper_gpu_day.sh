@@ -179,9 +179,22 @@ pre=; [ -z "$pols" ] || pre="mkdir -p gpu_policies && cp /root/stage/pol/*.tar.g
 # stage's start plus ~30 s of unpacking and packing, and 2026-12-24's call 32 on an H100 took 352 s at
 # DEADLINE_S 270 (an evaluation ran into the grace), 8 s short of the old dl + 90
 dl=${DAY_DEADLINE_S:-270}
+al=
+# the checkpoints kept last at two steps (a call killed while they were being written, 2026-12-25 call
+# 43): the first stage call brings the runs behind up to the others first (gpu_call.sh's ALIGN=1)
+if [ -n "$ckpts" ] && python3 - reports/paper_gpu/ckpt_vault.json <<'PY'
+import json, re, sys
+kept = json.load(open(sys.argv[1])).get("kept") or [{}]
+steps = {int(m.group(1)) for c in kept[-1].get("checkpoints", []) if (m := re.search(r"ckpt-(\d+)\.", c))}
+sys.exit(0 if len(steps) > 1 else 1)
+PY
+then
+  al="ALIGN=1 "
+  echo "  the kept checkpoints are at two steps: the first stage call has ALIGN=1 (later ones need not)"
+fi
 cat <<TXT
   $n. carry ["gpu_store", "gpu_code"], timeout_s $((dl + 150))
-     ${pre}CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
+     ${pre}${al}CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
      again at once, the same, while the allowance holds its timeout and ~60 s more (each call takes in a
      group the one before left at a checkpoint); after any call whose wall.txt names parts left, at once:
      bash scripts/gpu_ckpt_rest.sh (nothing carried)

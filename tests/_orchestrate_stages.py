@@ -9,6 +9,11 @@ restarted from a wrong state would not.
 Fault injection (environment): ``SDO_FAKE_CRASH_KIND`` + ``SDO_FAKE_CRASH_STEP`` make the first
 attempt of every run of that kind kill its own process (``os._exit``) at that step (worker loss);
 a control run with ``sdo.beta >= 1`` raises ``RunFailed`` ("NaN physics").
+
+``SDO_FAKE_GROUP_PROGRAM=1`` makes a control group behave as ``sdo/stages.py::_control_group`` does
+where its runs' checkpoints differ and none can roll back: the set with the lowest step trains first,
+as its own program, then the next; each program reports phase "compiling" and takes
+``SDO_FAKE_COMPILE_S`` (default 0) before its first step, and honours a stop at checkpoints only.
 """
 from __future__ import annotations
 
@@ -42,9 +47,17 @@ def _record_env(ctxs) -> None:
         (c.run_dir / "env-seen.json").write_text(json.dumps(seen))
 
 
+def _group_program() -> bool:
+    return os.environ.get("SDO_FAKE_GROUP_PROGRAM") == "1"
+
+
 def _loop(ctxs, n_steps: int, every: int, update):
     """Step every ctx in lockstep (as one vmapped program would), resuming from checkpoints."""
     _record_env(ctxs)
+    if _group_program():
+        for ctx in ctxs:
+            ctx.progress((ctx.ckpt.latest_step() or 0), n_steps, phase="compiling")
+        time.sleep(float(os.environ.get("SDO_FAKE_COMPILE_S", "0")))
     states = []
     for ctx in ctxs:
         latest = ctx.ckpt.latest()
@@ -63,7 +76,8 @@ def _loop(ctxs, n_steps: int, every: int, update):
             states[i] = (step, st)
             ctx.progress(step, n_steps, loss=float(np.abs(st["acc"]).sum()))
         time.sleep(_step_s())
-        if any(c.should_stop() for c in ctxs) and step < n_steps:
+        at_ckpt = step % every == 0 or not _group_program()
+        if at_ckpt and any(c.should_stop() for c in ctxs) and step < n_steps:
             for i, ctx in enumerate(ctxs):
                 ctx.ckpt.save(states[i][0], states[i][1])
             raise Interrupted(f"stopped at step {step}")
@@ -107,6 +121,14 @@ def fake_calibration(ctx):
 
 
 def _control(ctxs):
+    steps = [(c.ckpt.latest_step() or 0) for c in ctxs]
+    if _group_program() and len(set(steps)) > 1:  # one program per step, the lowest first
+        out: dict[int, object] = {}
+        for s in sorted(set(steps)):
+            idx = [i for i, x in enumerate(steps) if x == s]
+            for i, r in zip(idx, _control([ctxs[i] for i in idx])):
+                out[i] = r
+        return [out[i] for i in range(len(ctxs))]
     cfg0 = ctxs[0].cfg
     n = cfg0.ppo.num_updates
     out_states = []
