@@ -427,13 +427,17 @@ def fig_paired_spread(spreads: Mapping[str, pd.DataFrame], *, metric: str = "tra
                       window: int = 10) -> Figure:
     """Two panels along training, a line per stage: (a) the sd over seeds of the paired difference
     (sdo - baseline) of ``metric``, (b) its mean. ``spreads``: {stage: analysis.replication.paired_spread
-    output}; stages with no rows are left out."""
+    output}; stages with no rows are left out. A line holds the steps where all of its stage's seeds
+    are logged (the most it has anywhere): where some seeds have trained further than the others (a
+    stage cut while it wrote its checkpoints), the tail of a few seeds is another sample."""
     have = {k: v for k, v in spreads.items() if v is not None and len(v)}
     if not have:
         raise ValueError("paired spread: no stage has two seeds with both arms logged")
     fig, (a, b) = _new_figure(10.0, 3.8, ncols=2)
     for i, (stage, df) in enumerate(have.items()):
-        label = f"{stage} (≤{int(df['n'].max())} seeds)"
+        full = int(df["n"].max())
+        df = df[df["n"] == full]
+        label = f"{stage} ({full} seeds)"
         a.plot(df["step"], df["sd"], color=f"C{i}", lw=1.4, label=label)
         b.plot(df["step"], df["mean"], color=f"C{i}", lw=1.4, label=label)
     b.axhline(0.0, color="k", lw=0.6)

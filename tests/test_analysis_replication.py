@@ -110,3 +110,19 @@ def test_paired_spread_needs_two_seeds_with_both_arms_and_checks_input():
         paired_spread(c, window=0)
     with pytest.raises(ValueError, match="seed"):
         paired_spread(c.drop(columns=["seed"]))
+
+
+def test_the_paired_spread_figure_leaves_out_a_tail_that_only_some_seeds_logged():
+    from analysis.figures import fig_paired_spread
+
+    c = _curves({0: 2.0, 1: -2.0, 2: 0.0})
+    # seeds 0 and 1 trained 5 updates further than seed 2 (a stage cut while it wrote its checkpoints)
+    more = c[c["seed"].isin([0, 1]) & (c["step"] > 1500)].copy()
+    more["step"] = more["step"] + 500
+    c = pd.concat([c, more[more["step"] > 2000]], ignore_index=True)
+    sp = paired_spread(c, window=5)
+    assert sp["step"].max() == 2500.0 and set(sp[sp["step"] > 2000]["n"]) == {2}
+    fig = fig_paired_spread({"formal": sp}, window=5)
+    line = fig.axes[0].get_lines()[0]
+    assert float(max(line.get_xdata())) == 2000.0  # where all three seeds are logged
+    assert line.get_label() == "formal (3 seeds)"
