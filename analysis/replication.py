@@ -17,6 +17,12 @@ It reads runs tables (the report's ``runs.csv``) only, so it imports no JAX.
 a seed are (sd over seeds of the paired difference). In a stage whose bonus is numerically zero the
 two arms of a seed differ only by execution, so its curve is the yardstick for a stage whose bonus
 acts (2026-12-24: Eq. 23's ``formal`` beside ``formal_live``).
+
+:func:`contrast_stages` compares two stages' paired effects at their endpoint: are the sdo - baseline
+differences of one stage (say, one whose bonus acts) drawn from the same distribution as another's
+(say, one whose bonus is ~0, so that its differences are execution noise alone)? Welch's t and an
+exact permutation test on the means, Brown-Forsythe on the spreads. :func:`stage_contrasts` makes one
+row per pair of formal-kind stages that trained the same env-steps a run.
 """
 from __future__ import annotations
 
@@ -28,7 +34,8 @@ import pandas as pd
 
 from analysis.stats import paired_compare
 
-__all__ = ["ReplicationResult", "compare_executions", "paired_spread"]
+__all__ = ["ReplicationResult", "StageContrast", "compare_executions", "contrast_stages", "paired_spread",
+           "stage_contrasts"]
 
 
 @dataclass(frozen=True)
@@ -199,3 +206,114 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+@dataclass(frozen=True)
+class StageContrast:
+    """Two stages' paired effects (treatment - baseline per seed) on one endpoint, side by side."""
+    stage_a: str
+    stage_b: str
+    endpoint: str
+    n_a: int
+    n_b: int
+    mean_a: float
+    mean_b: float
+    sd_a: float
+    sd_b: float
+    mean_diff: float             # mean_b - mean_a
+    welch_t: float
+    welch_pvalue: float
+    perm_pvalue: float           # two-sided, on mean_b - mean_a, over splits of the pooled differences
+    perm_method: str             # "exact" (every split) or "monte carlo (N)"
+    spread_pvalue: float         # Brown-Forsythe (Levene about the median), two-sided
+    bonus_a: float | None        # mean final sdo bonus a step of the stage's treatment runs, if logged
+    bonus_b: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _stage_effects(runs: pd.DataFrame, stage: str, endpoint: str, baseline: str, treatment: str) -> np.ndarray:
+    s = runs[(runs["stage"].astype(str) == stage) & (runs["status"] == "done")
+             & runs["condition"].isin([baseline, treatment])]
+    if s[endpoint].isna().any():
+        raise ValueError(f"{stage}: a finished run has no {endpoint}")
+    if s.duplicated(["condition", "seed"]).any():
+        raise ValueError(f"{stage}: a (condition, seed) appears twice")
+    wide = s.pivot(index="seed", columns="condition", values=endpoint).dropna()
+    if baseline not in wide or treatment not in wide:
+        return np.zeros(0)
+    return (wide[treatment] - wide[baseline]).to_numpy(float)
+
+
+def _bonus(runs: pd.DataFrame, stage: str, treatment: str) -> float | None:
+    if "train_sdo_bonus_final" not in runs:
+        return None
+    v = pd.to_numeric(runs[(runs["stage"].astype(str) == stage) & (runs["status"] == "done")
+                           & (runs["condition"] == treatment)]["train_sdo_bonus_final"], errors="coerce").dropna()
+    return float(v.mean()) if len(v) else None
+
+
+def contrast_stages(runs: pd.DataFrame, stage_a: str, stage_b: str, *, endpoint: str = "eval_return",
+                    baseline: str = "baseline", treatment: str = "sdo", n_mc: int = 100_000,
+                    seed: int = 0) -> StageContrast:
+    """Compare the per-seed paired differences of ``stage_a`` and ``stage_b`` (finished runs of a runs
+    table). The permutation test is exact (every split of the pooled differences into groups of n_a and
+    n_b) up to 200,000 splits, else ``n_mc`` seeded random splits. Raises ValueError for a missing
+    column, a duplicated run, or a stage with fewer than three paired seeds."""
+    from math import comb
+
+    from scipy import stats as sps
+
+    need = {"stage", "condition", "seed", "status", endpoint}
+    missing = need - set(runs.columns)
+    if missing:
+        raise ValueError(f"runs table: missing column(s) {sorted(missing)}")
+    da = _stage_effects(runs, stage_a, endpoint, baseline, treatment)
+    db = _stage_effects(runs, stage_b, endpoint, baseline, treatment)
+    for st, d in ((stage_a, da), (stage_b, db)):
+        if len(d) < 3:
+            raise ValueError(f"{st}: {len(d)} paired seed(s) with both arms finished; a contrast needs 3")
+    w = sps.ttest_ind(db, da, equal_var=False)
+    if comb(len(da) + len(db), len(da)) <= 200_000:
+        n_res, how = np.inf, "exact"
+    else:
+        n_res, how = n_mc, f"monte carlo ({n_mc})"
+    perm = sps.permutation_test((db, da), lambda x, y, axis: np.mean(x, axis=axis) - np.mean(y, axis=axis),
+                                permutation_type="independent", n_resamples=n_res, alternative="two-sided",
+                                vectorized=True, rng=np.random.default_rng(seed))
+    lev = sps.levene(da, db, center="median")
+    return StageContrast(
+        stage_a=stage_a, stage_b=stage_b, endpoint=endpoint, n_a=int(len(da)), n_b=int(len(db)),
+        mean_a=float(da.mean()), mean_b=float(db.mean()), sd_a=float(da.std(ddof=1)), sd_b=float(db.std(ddof=1)),
+        mean_diff=float(db.mean() - da.mean()), welch_t=float(w.statistic), welch_pvalue=float(w.pvalue),
+        perm_pvalue=float(perm.pvalue), perm_method=how, spread_pvalue=float(lev.pvalue),
+        bonus_a=_bonus(runs, stage_a, treatment), bonus_b=_bonus(runs, stage_b, treatment))
+
+
+def stage_contrasts(runs: pd.DataFrame, stages: list[str], *,
+                    endpoints: tuple[str, ...] = ("eval_return", "eval_episode_length")) -> pd.DataFrame:
+    """One row per pair of ``stages`` (in the order given) and endpoint, where both stages have at least
+    three paired seeds finished and their runs trained the same ``total_timesteps``: the columns of
+    :class:`StageContrast`. Stages that trained other budgets are not compared (a 20M effect beside a
+    300M one measures the budget)."""
+    rows = []
+    done = runs[runs["status"] == "done"] if "status" in runs else runs.iloc[0:0]
+    budget = {}
+    for st in stages:
+        t = pd.to_numeric(done[done["stage"].astype(str) == st].get("total_timesteps", pd.Series(dtype=float)),
+                          errors="coerce").dropna().unique()
+        budget[st] = float(t[0]) if len(t) == 1 else None
+    for i, a in enumerate(stages):
+        for b in stages[i + 1:]:
+            if budget[a] is None or budget[a] != budget[b]:
+                continue
+            for ep in endpoints:
+                if ep not in runs:
+                    continue
+                try:
+                    rows.append(contrast_stages(runs, a, b, endpoint=ep).to_dict())
+                except ValueError:
+                    continue
+    cols = list(StageContrast.__dataclass_fields__)
+    return pd.DataFrame(rows, columns=cols)

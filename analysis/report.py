@@ -10,7 +10,8 @@ built.
 The stage named ``formal`` (the paper's study) gives ``paired.json``, Fig. 6 and ``table5_*``; every
 further stage of kind ``formal`` (e.g. a powered study at a smaller budget) gets a section of its own:
 ``paired_<stage>.json``, ``table5_<stage>_<metric>`` and a power table ``table_power_<stage>``. Stages
-are never pooled.
+are never pooled; formal-kind stages that trained the same env-steps a run are set side by side in
+``table_stage_contrasts`` (their paired effects compared, not merged).
 
 Staleness: ``manifest.json`` records, for every figure and table, the sha256 of its input data and the
 code version (hash of this package's source + matplotlib version).  An artifact whose inputs and code are
@@ -36,7 +37,7 @@ import pandas as pd
 from analysis import figures as F
 from analysis import tables as T
 from analysis.headline import PAPER, build_headline, formal_stages, headline_html, stage_progress
-from analysis.replication import paired_spread
+from analysis.replication import paired_spread, stage_contrasts
 from analysis.validation import cells_frame, sweep_summary
 from analysis.stats import bootstrap_warning, compare_family, min_detectable_dz, n_required, paired_t_power
 from sdo.study import CONDITIONS
@@ -461,6 +462,7 @@ def _build_into(tables: StudyTables, out: Path, *, study: str, provenance: Mappi
     _write_section_json(out, sections)
     artifacts += _training_curves(curves, runs)
     artifacts += _paired_spread(curves)
+    artifacts += _stage_contrasts(runs, [formal_stage] + others, missing)
     artifacts += _table_zero_action(runs, missing)
     artifacts += _table3_roles(tables, missing)
     artifacts += _table4_settings(tables, missing)
@@ -917,6 +919,28 @@ def _paired_spread(curves: pd.DataFrame | None) -> list[_Artifact]:
                         {"last_step": ".4g", "step_of_sd_max": ".4g", "sd_last": ".2f", "mean_last": ".2f",
                          "sd_max": ".2f"}),
     ]
+
+
+def _stage_contrasts(runs: pd.DataFrame, stages: Sequence[str], missing: list[str]) -> list[_Artifact]:
+    """Table: every pair of formal-kind stages with the same env-steps a run, their paired effects side
+    by side (analysis.replication.stage_contrasts). Beside a stage whose bonus is ~0, whose paired
+    differences are execution noise alone, it says whether another stage's effect is more than that."""
+    if runs is None or runs.empty or len(stages) < 2:
+        return []
+    df = stage_contrasts(runs, list(stages))
+    if df.empty:
+        missing.append("stage contrasts: no two formal-kind stages with the same env-steps a run and "
+                       "three finished pairs each")
+        return []
+    caption = ("Two formal-kind stages that trained the same env-steps a run: the mean and sd over seeds of "
+               "each one's sdo − baseline difference, the difference of the means (b − a) with Welch's t and "
+               "a two-sided permutation test over splits of the pooled differences, Brown–Forsythe's test of "
+               "the spreads, and each stage's final sdo bonus a step. Where one stage's bonus is ~0, its "
+               "differences are what execution alone gives, the yardstick for the other's.")
+    return [_table_artifact("table_stage_contrasts", "Paired effects of stages with the same budget", caption, df,
+                            {"mean_a": ".4g", "mean_b": ".4g", "sd_a": ".4g", "sd_b": ".4g", "mean_diff": ".4g",
+                             "welch_t": ".4g", "welch_pvalue": ".4f", "perm_pvalue": ".4f", "spread_pvalue": ".4f",
+                             "bonus_a": ".3g", "bonus_b": ".3g"})]
 
 
 def _training_curves(curves: pd.DataFrame | None, runs: pd.DataFrame | None = None) -> list[_Artifact]:
