@@ -12,27 +12,19 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 import tarfile
 from pathlib import Path
 
 import pytest
 
-from test_scripts_cross_day import SCRIPTS, SPEC, _env, _formal_runs, _sdo_run
+from test_scripts_cross_day import _env, _formal_runs, _sdo_run, make_tree
 
-REPO = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")]
 
 
 def _tree(tmp: Path) -> Path:
-    w = tmp / "w"
-    (w / "scripts").mkdir(parents=True)
-    (w / "experiments").mkdir()
-    for s in SCRIPTS:
-        shutil.copy(REPO / "scripts" / s, w / "scripts" / s)
-    (w / "experiments" / "x.yaml").write_text(SPEC)
-    return w
+    return make_tree(tmp / "w")
 
 
 def _call(w: Path, tmp: Path, out: Path, deadline: int, **env: str) -> subprocess.CompletedProcess:

@@ -94,13 +94,18 @@ def _formal_runs(store: Path) -> dict[str, dict]:
     return out
 
 
-def test_a_formal_group_resumes_on_another_day_from_what_landed(tmp_path):
-    day1 = tmp_path / "day1"
-    (day1 / "scripts").mkdir(parents=True)
-    (day1 / "experiments").mkdir()
+def make_tree(root: Path) -> Path:
+    """A working tree with the GPU-call scripts and the test study's spec (experiments/x.yaml)."""
+    (root / "scripts").mkdir(parents=True)
+    (root / "experiments").mkdir()
     for s in SCRIPTS:
-        shutil.copy(REPO / "scripts" / s, day1 / "scripts" / s)
-    (day1 / "experiments" / "x.yaml").write_text(SPEC)
+        shutil.copy(REPO / "scripts" / s, root / "scripts" / s)
+    (root / "experiments" / "x.yaml").write_text(SPEC)
+    return root
+
+
+def test_a_formal_group_resumes_on_another_day_from_what_landed(tmp_path):
+    day1 = make_tree(tmp_path / "day1")
     (day1 / ".gitignore").write_text("/gpu_store/\n/gpu_ckpt/\n/gpu_ckpt_*/\n/gpu_calls/\n/gpu_policies/\n")
     local = tmp_path / "local"
     # the upstream stages on this CPU (fast), the formal stage's store what the call carries
