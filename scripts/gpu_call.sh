@@ -55,8 +55,9 @@ SPEC="${SPEC:-experiments/gpu.yaml}"
 [ -f "$SPEC" ] || { echo "error: SPEC $SPEC: no such file" | tee "$OUT/error.txt"; exit 2; }
 if [ -n "${CKPT:-}" ]; then
   GRACE_S="${GRACE_S:-60}"
-  if ! [[ "$GRACE_S" =~ ^[0-9]+$ ]] || [ "$GRACE_S" -lt 60 ]; then
-    echo "error: GRACE_S=$GRACE_S: with CKPT=1 a stop must reach its next checkpoint and write it; give GRACE_S >= 60" | tee "$OUT/error.txt"
+  # MIN_GRACE_S: only for the CPU rehearsals, whose checkpoints take a second
+  if ! [[ "$GRACE_S" =~ ^[0-9]+$ ]] || [ "$GRACE_S" -lt "${MIN_GRACE_S:-60}" ]; then
+    echo "error: GRACE_S=$GRACE_S: with CKPT=1 a stop must reach its next checkpoint and write it; give GRACE_S >= ${MIN_GRACE_S:-60}" | tee "$OUT/error.txt"
     exit 2
   fi
 fi
@@ -187,6 +188,13 @@ for cfg in sorted(root.glob("*/config.json")):
         print(d.name, max(steps))
 PY
 }
+# the processes whose parent is $1 (from /proc: no procps needed)
+child_pids() {
+  local f
+  for f in /proc/[0-9]*/stat; do
+    awk -v p="$1" '{sub(/^.*\) /, ""); if ($2 == p) {split(FILENAME, a, "/"); print a[3]}}' "$f" 2>/dev/null
+  done
+}
 # ALIGN=1: bring the runs behind to the next checkpoint in a short first pass (see the header)
 align_pass() {
   local st=$1 steps lo behind t0 pid seen k
@@ -218,7 +226,11 @@ PY
     [ -n "$seen" ] && break
     sleep 1
   done
-  [ -n "$seen" ] && kill -TERM "$pid" 2>/dev/null
+  # the stop goes to the stage's own process, not to `timeout`: a signal to `timeout` starts its
+  # kill-after countdown (GRACE_S), shorter than a compile plus ten updates and their checkpoints
+  if [ -n "$seen" ]; then
+    for c in $(child_pids "$pid"); do kill -TERM "$c" 2>/dev/null; done
+  fi
   wait "$pid"
   grep -v "steps/s" "$OUT/align.log" >> "$OUT/stages.log"
   steps=$(ckpt_steps "$st")

@@ -67,8 +67,9 @@ def test_a_group_left_at_two_checkpoint_steps_trains_as_one_program_again(tmp_pa
     for p in (behind / "checkpoints").glob(f"ckpt-{s[1]:012d}.*"):
         p.unlink()
 
+    # the compile outlasts GRACE_S: a stop sent to `timeout` instead of the stage would have it killed
     r2 = _call(w, tmp_path, tmp_path / "out2", 200, ALIGN="1", SDO_FAKE_GROUP_PROGRAM="1",
-               SDO_FAKE_COMPILE_S="3", SDO_FAKE_STEP_S="0.5")
+               SDO_FAKE_COMPILE_S="4", SDO_FAKE_STEP_S="0.5", MIN_GRACE_S="1", GRACE_S="2")
     assert r2.returncode == 0, r2.stdout[-2000:] + r2.stderr[-2000:]
     wall = _logs(tmp_path / "out2")
     assert f"align formal: 1 run(s) at step {s[0]}, the others at {s[1]}" in wall, wall
