@@ -25,7 +25,7 @@
 #   reeval   scripts/reevaluate.py on REEVAL_STAGE's (default formal) stored policies with 512 envs and
 #            --check -> $OUT/reeval_<stage>_e512.json; the policies come from the carried
 #            gpu_policies/*.tar.gz (carry the formal ones only: the call must stay under 64 MiB)
-# With CKPT=1 GRACE_S defaults to 60 and may not be less: a stop goes on to the group's next checkpoint
+# With CKPT=1 GRACE_S defaults to 90 and may not be less than 60: a stop goes on to the group's next checkpoint
 # (10 PPO updates of ten formal runs, ~45 s on an H100) and writes it; 2026-12-25 call 43 (GRACE_S 30)
 # was killed while the ten checkpoints were being written, leaving four runs one checkpoint ahead.
 # ALIGN=1 (with CKPT=1; paper_gpu_day.sh says when): where the stage's unfinished runs resume from
@@ -54,7 +54,7 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 SPEC="${SPEC:-experiments/gpu.yaml}"
 [ -f "$SPEC" ] || { echo "error: SPEC $SPEC: no such file" | tee "$OUT/error.txt"; exit 2; }
 if [ -n "${CKPT:-}" ]; then
-  GRACE_S="${GRACE_S:-60}"
+  GRACE_S="${GRACE_S:-90}"
   # MIN_GRACE_S: only for the CPU rehearsals, whose checkpoints take a second
   if ! [[ "$GRACE_S" =~ ^[0-9]+$ ]] || [ "$GRACE_S" -lt "${MIN_GRACE_S:-60}" ]; then
     echo "error: GRACE_S=$GRACE_S: with CKPT=1 a stop must reach its next checkpoint and write it; give GRACE_S >= ${MIN_GRACE_S:-60}" | tee "$OUT/error.txt"

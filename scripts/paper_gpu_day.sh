@@ -177,7 +177,9 @@ pre=; [ -z "$pols" ] || pre="mkdir -p gpu_policies && cp /root/stage/pol/*.tar.g
 # checkpoints, so a takeback loses one short call; CKPT=1 brings every checkpoint back with it.
 # The timeout is a ceiling (only the time used counts): a call ends within DEADLINE_S + GRACE_S of its
 # stage's start plus ~30 s of unpacking and packing, and 2026-12-24's call 32 on an H100 took 352 s at
-# DEADLINE_S 270 (an evaluation ran into the grace), 8 s short of the old dl + 90
+# DEADLINE_S 270 (an evaluation ran into the grace), 8 s short of the old dl + 90. GRACE_S 90 (at least
+# 60 with CKPT=1): a stop's way to the next checkpoint and its writes took up to ~50 s of ten runs on
+# an H100, and 2026-12-25's call 43 was killed mid-write at GRACE_S 30; so the timeout is dl + 180
 dl=${DAY_DEADLINE_S:-270}
 al=
 # the checkpoints kept last at two steps (a call killed while they were being written, 2026-12-25 call
@@ -193,8 +195,8 @@ then
   echo "  the kept checkpoints are at two steps: the first stage call has ALIGN=1 (later ones need not)"
 fi
 cat <<TXT
-  $n. carry ["gpu_store", "gpu_code"], timeout_s $((dl + 150))
-     ${pre}${al}CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=60 bash scripts/gpu_call.sh STAGE[,STAGE]
+  $n. carry ["gpu_store", "gpu_code"], timeout_s $((dl + 180))
+     ${pre}${al}CKPT=1 SKIP_INSTALL=1 SPEC=$SPEC STUDY_CODE=$code DEADLINE_S=$dl GRACE_S=90 bash scripts/gpu_call.sh STAGE[,STAGE]
      again at once, the same, while the allowance holds its timeout and ~60 s more (each call takes in a
      group the one before left at a checkpoint); after any call whose wall.txt names parts left, at once:
      bash scripts/gpu_ckpt_rest.sh (nothing carried)
