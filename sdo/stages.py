@@ -332,11 +332,13 @@ def _device() -> str:
     return f"{d.platform}:{getattr(d, 'device_kind', d.platform)}"
 
 
-def _attempts_summary(history: list[dict], device: str, wall_s: float) -> dict:
+def _attempts_summary(history: list[dict], device: str, wall_s: float, sps: float | None = None) -> dict:
     """What a run's results say of all its processes, not only the last (``device``, ``wall_s``,
     ``sps_aggregate`` are this process's): ``devices``, every device an attempt trained or evaluated
     on, in order; ``attempts``; ``wall_s_total``, this process's wall time plus the earlier attempts'
-    (started to ended, as status.json's history has them; a killed one to its last progress report)."""
+    (started to ended, as status.json's history has them; a killed one to its last progress report);
+    ``sps_by_attempt``, one run's env-steps/s in each attempt (an earlier one's from its last progress
+    report, None where it reported none; the last is ``sps``, this process's)."""
     earlier = history[:-1]
     devices: list[str] = []
     for d in [h.get("device") for h in earlier] + [device]:
@@ -344,7 +346,9 @@ def _attempts_summary(history: list[dict], device: str, wall_s: float) -> dict:
             devices.append(str(d))
     before = sum(max(0.0, float(h["ended"]) - float(h["started"])) for h in earlier
                  if isinstance(h.get("ended"), (int, float)) and isinstance(h.get("started"), (int, float)))
-    return {"devices": devices, "attempts": max(1, len(history)), "wall_s_total": float(before + wall_s)}
+    rates = [float(h["sps"]) if isinstance(h.get("sps"), (int, float)) else None for h in earlier]
+    return {"devices": devices, "attempts": max(1, len(history)), "wall_s_total": float(before + wall_s),
+            "sps_by_attempt": rates + [None if sps is None else float(sps)]}
 
 
 def _control_group(ctxs: list[RunContext]) -> list:
@@ -469,7 +473,8 @@ def _control_group(ctxs: list[RunContext]) -> list:
                    backend=env.backend, warp_buffers=env.buffers,
                    sps_aggregate=float(res.sps), compile_s=float(res.compile_s),
                    wall_s=float(time.perf_counter() - t_start),
-                   **_attempts_summary(c.attempts(), device, float(time.perf_counter() - t_start)),
+                   **_attempts_summary(c.attempts(), device, float(time.perf_counter() - t_start),
+                                       float(res.sps) / len(ctxs) if res.sps and math.isfinite(res.sps) else None),
                    train_mimic_return_final=last.get("train/mimic_return"),
                    train_episode_length_final=last.get("train/episode_length"),
                    train_sdo_bonus_final=last.get("train/sdo_bonus"))

@@ -334,6 +334,8 @@ def test_sigkill_then_resume(reference, tmp_path):
         res = json.loads((store / k / "results.json").read_text())
         assert res["attempts"] == 2 and res["devices"] == [h[1]["device"]], res
         assert res["wall_s_total"] > res["wall_s"], res
+        # the killed attempt's progress is on record, and the rate of each attempt beside the last's
+        assert h[0]["reached"] > 0 and len(res["sps_by_attempt"]) == 2 and res["sps_by_attempt"][1] > 0, (h, res)
     for rr in plan.runs:
         assert rr.status == "done", (rr.stage, rr.key, rr.status)
         if rr.key not in before:  # not started before the kill: one attempt

@@ -18,6 +18,7 @@ def test_each_attempt_is_kept_with_what_the_stage_noted(tmp_path):
     assert rd.history() == []
     rd.set_status("running", resumed_from=None)
     rd.note_attempt(device="gpu:A")
+    rd.write_progress(40, 100, {"phase": "training", "sps": 250.0})
     rd.set_status("partial", reason="interrupted")
     rd.set_status("running", resumed_from=10)
     rd.note_attempt(device="gpu:B")
@@ -27,6 +28,8 @@ def test_each_attempt_is_kept_with_what_the_stage_noted(tmp_path):
     assert [e["device"] for e in h] == ["gpu:A", "gpu:B"]
     assert [e["status"] for e in h] == ["partial", "done"]
     assert [e["resumed_from"] for e in h] == [None, 10]
+    # how far and how fast the first got, from its last progress report; the second reported nothing
+    assert (h[0]["reached"], h[0]["sps"]) == (40, 250.0) and "reached" not in h[1] and "sps" not in h[1]
     assert all(e["ended"] >= e["started"] for e in h) and h[1]["started"] >= h[0]["ended"]
     rd.note_attempt(device="gpu:C")  # after the run ended: no change
     assert rd.history()[-1]["device"] == "gpu:B"
@@ -38,23 +41,26 @@ def test_a_killed_attempt_ends_at_its_last_progress_report(tmp_path):
     rd.set_status("running")
     started = rd.history()[0]["started"]
     time.sleep(0.01)
-    rd.write_progress(5, 10, {})
+    rd.write_progress(5, 10, {"sps": 99.5})
     last_seen = rd.progress()["time"]
     time.sleep(0.01)
     rd.set_status("running", resumed_from=5)  # the first process was SIGKILLed: nobody closed its entry
     first = rd.history()[0]
     assert first["status"] == "killed" and first["ended"] == last_seen and first["ended"] >= started
+    assert (first["reached"], first["sps"]) == (5, 99.5)
     assert "ended" not in rd.history()[1]
 
 
 def test_attempts_summary_counts_every_process():
-    hist = [{"started": 100.0, "ended": 160.0, "device": "cuda:NVIDIA H100"},
+    hist = [{"started": 100.0, "ended": 160.0, "device": "cuda:NVIDIA H100", "sps": 99000.0},
             {"started": 200.0, "ended": 230.0, "device": "cuda:NVIDIA H100"},
             {"started": 300.0}]  # this process: still running
-    s = _attempts_summary(hist, "cuda:NVIDIA H200", 12.5)
-    assert s == {"devices": ["cuda:NVIDIA H100", "cuda:NVIDIA H200"], "attempts": 3, "wall_s_total": pytest.approx(102.5)}
+    s = _attempts_summary(hist, "cuda:NVIDIA H200", 12.5, 106000.0)
+    assert s == {"devices": ["cuda:NVIDIA H100", "cuda:NVIDIA H200"], "attempts": 3, "wall_s_total": pytest.approx(102.5),
+                 "sps_by_attempt": [99000.0, None, 106000.0]}
     # a run stored before the history was kept: this process alone
-    assert _attempts_summary([], "cpu:cpu", 3.0) == {"devices": ["cpu:cpu"], "attempts": 1, "wall_s_total": 3.0}
+    assert _attempts_summary([], "cpu:cpu", 3.0) == {"devices": ["cpu:cpu"], "attempts": 1, "wall_s_total": 3.0,
+                                                     "sps_by_attempt": [None]}
 
 
 def test_the_report_names_every_device_a_run_ran_on(tmp_path):

@@ -7,7 +7,8 @@ Layout of ``<store>/<key>/``::
     status.json      {status: running|partial|done|failed, attempts, created, started, updated,
                       finished, host, pid, reason, results_sha256, artifacts_sha256 (when done),
                       history: one entry an attempt {attempt, started, host, pid, resumed_from, ended,
-                      status, and what the stage noted, e.g. device}}
+                      status, reached and sps (its last progress report), and what the stage noted,
+                      e.g. device}}
     inputs.json      {upstream run key: its results_hash} as read when this run started
     checkpoints/     ckpt-<step>.npz (zip CRCs) | ckpt-<step>.bin (sha256 footer); last two kept;
                      an unreadable one is moved to checkpoints/bad/
@@ -398,12 +399,22 @@ class RunDir:
             # the running attempt ends here; one that is still open when the next starts was killed
             # unseen, and its last progress report (or status update) is the latest time it is known
             # to have lived
+            prog = self.progress() or {}
             if status == "running":
-                seen = [st.get("updated"), (self.progress() or {}).get("time")]
+                seen = [st.get("updated"), prog.get("time")]
                 seen = [x for x in seen if isinstance(x, (int, float)) and x >= history[-1].get("started", 0)]
                 history[-1].update(ended=max(seen) if seen else history[-1].get("started", t), status="killed")
             else:
                 history[-1].update(ended=t, status=status)
+            # how far this attempt got and how fast, from its last progress report (a killed attempt's
+            # rate is known only here: results.json's sps_aggregate is the finishing process's)
+            p_t = prog.get("time")
+            if isinstance(p_t, (int, float)) and p_t >= history[-1].get("started", 0):
+                info = prog.get("info") if isinstance(prog.get("info"), dict) else {}
+                if isinstance(prog.get("done"), (int, float)):
+                    history[-1]["reached"] = prog["done"]
+                if isinstance(info.get("sps"), (int, float)):
+                    history[-1]["sps"] = float(info["sps"])
         st.update(status=status, updated=t, host=socket.gethostname(), pid=os.getpid(), key=self.key)
         if status == "running":
             st["attempts"] = int(st.get("attempts", 0)) + 1
