@@ -113,7 +113,38 @@ def test_committed_summary_rebuilds_from_its_files(monkeypatch):
     """reports/formal/reeval/summary_formal_e512.json is what the module makes of the committed files."""
     monkeypatch.chdir(ROOT)  # the summary names its files relative to the repository
     stored = json.loads((REEVAL / "summary_formal_e512.json").read_text())
-    rebuilt = reeval.summarize(repeat=tuple(stored["repeat"]["files"]), contrast=tuple(stored["contrast"]["files"]))
+    rebuilt = reeval.summarize(repeat=tuple(stored["repeat"]["files"]), contrast=tuple(stored["contrast"]["files"]),
+                               power=(stored["power"]["file"], stored["power"]["effect_pct"]))
     assert json.loads(json.dumps(rebuilt, sort_keys=True)) == stored
     rep = stored["repeat"]["endpoints"]["eval_return"]
     assert rep["n"] == 10 and rep["n_identical"] < 10  # the Warp GPU does not repeat bit for bit
+
+
+def test_power_at_a_known_spread(tmp_path):
+    """Differences 0, 10, 20, 30, 40 about a baseline mean of 500: sd 15.81; 3 % of 500 is 15."""
+    a = _file(tmp_path / "a.json", "aa", _pairs([400, 450, 500, 550, 600], [0, 10, 20, 30, 40]))
+    p = reeval.summarize(power=(str(a), 3.0))["power"]
+    assert p["mean_baseline"] == pytest.approx(500.0)
+    assert p["sd_diff"] == pytest.approx(15.8113883)
+    assert p["dz"] == pytest.approx(15 / 15.8113883)
+    from analysis.stats import n_required, paired_t_power
+    assert p["n_for_80"] == n_required(15 / 15.8113883, power=0.8) and p["n_for_90"] > p["n_for_80"]
+    assert p["power_at_n"] == pytest.approx(paired_t_power(15 / 15.8113883, 5))
+    assert p["sd_ci_low"] < p["sd_diff"] < p["sd_ci_high"]
+    lo_n, hi_n = p["n_for_80_at_sd_ci"]
+    assert lo_n <= p["n_for_80"] <= hi_n
+
+
+@pytest.mark.parametrize("pct, needle", [("0", "positive percentage"), ("-1", "positive percentage"),
+                                         ("nan", "positive percentage"), ("x", "not a number")])
+def test_power_bad_pct(tmp_path, capsys, pct, needle):
+    a = _file(tmp_path / "a.json", "aa", _pairs([1, 2, 3], [0, 1, 3]))
+    assert reeval.main(["--power", str(a), pct]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle in err
+
+
+def test_power_needs_spread(tmp_path, capsys):
+    a = _file(tmp_path / "a.json", "aa", _pairs([1, 2, 3], [2, 2, 2]))
+    assert reeval.main(["--power", str(a), "3"]) == 2
+    assert "no spread" in capsys.readouterr().err
