@@ -278,9 +278,10 @@ def test_a_resumed_day_lists_every_checkpoint_carry_and_the_stage_call_restores_
                           capture_output=True, text=True, timeout=60)
     assert kept.returncode == 0, kept.stderr
     shutil.rmtree(repo / "gpu_ckpt")
-    # the resumed stage named, one with no finished run: no policy is carried (tests/test_resume_policies.py)
+    # the resumed stage named, one with no finished run in the committed store (`predictor_table1`, never
+    # run; `formal` finished on 2026-12-25): no policy is carried (tests/test_resume_policies.py)
     ok = subprocess.run(["bash", str(repo / "scripts" / "paper_gpu_day.sh"), str(tmp_path / "p")], cwd=repo,
-                        env={**env, "RESUME": "1", "RESUME_STAGES": "formal"}, capture_output=True, text=True,
+                        env={**env, "RESUME": "1", "RESUME_STAGES": "predictor_table1"}, capture_output=True, text=True,
                         timeout=600)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     folders = sorted(p.name for p in repo.glob("gpu_ckpt_*"))
