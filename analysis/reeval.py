@@ -24,9 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +34,7 @@ import pandas as pd
 
 from analysis.replication import contrast_stages
 from analysis.stats import n_required, paired_t_power
+from analysis.tables import atomic_write_text
 
 ENDPOINTS = ("eval_return", "eval_episode_length")
 _NEED = ("key", "condition", "seed", "eval_return", "eval_episode_length")
@@ -200,20 +199,6 @@ def summarize(repeat: tuple[str, str] | None = None, contrast: tuple[str, str] |
     return out
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m analysis.reeval", description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeat", nargs=2, metavar=("A", "B"), help="two evaluations of the same runs")
@@ -242,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     text = json.dumps(s, indent=2, sort_keys=True) + "\n"
     if args.out:
-        _write_atomic(Path(args.out), text)
+        atomic_write_text(args.out, text)
     print(text, end="")
     return 0
 
